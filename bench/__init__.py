@@ -1,0 +1,1 @@
+"""Benchmarks: `python -m bench [TOPIC ...]` runs bench/bench_<topic>.py main() functions."""

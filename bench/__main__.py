@@ -1,0 +1,78 @@
+"""Run benchmarks: `python -m bench` (all) or `python -m bench engine render` (some).
+
+Each `bench/bench_<topic>.py` has `main() -> dict`; its result is written to
+`bench/results/<topic>.json` with a `_meta` block (host, CPU count, Python, date, seconds).
+A benchmark that raises is reported and makes the exit status 1; the others still run.
+"""
+
+from __future__ import annotations
+
+import datetime
+import importlib
+import json
+import os
+import platform
+import socket
+import sys
+import time
+import traceback
+from pathlib import Path
+
+HERE = Path(__file__).resolve().parent
+
+
+def topics() -> list[str]:
+    return sorted(p.stem.removeprefix("bench_") for p in HERE.glob("bench_*.py"))
+
+
+def _summary(result: dict) -> str:
+    flat = []
+    for key, value in result.items():
+        if key.startswith("_"):
+            continue
+        if isinstance(value, (int, float, str, bool)) or value is None:
+            flat.append(f"{key}={value}")
+    text = ", ".join(flat)
+    return text if len(text) <= 300 else text[:297] + "..."
+
+
+def main(argv: list[str]) -> int:
+    available = topics()
+    wanted = argv or available
+    unknown = [t for t in wanted if t not in available]
+    if unknown:
+        print(f"unknown benchmark(s): {', '.join(unknown)} (available: {', '.join(available)})", file=sys.stderr)
+        return 2
+    if str(HERE.parent) not in sys.path:
+        sys.path.insert(0, str(HERE.parent))
+    results_dir = HERE / "results"
+    results_dir.mkdir(exist_ok=True)
+    failed = 0
+    for topic in wanted:
+        print(f"== {topic}", flush=True)
+        start = time.perf_counter()
+        try:
+            module = importlib.import_module(f"bench.bench_{topic}")
+            result = module.main()
+        except Exception:
+            failed += 1
+            traceback.print_exc()
+            print(f"{topic}: FAILED", flush=True)
+            continue
+        seconds = time.perf_counter() - start
+        result = dict(result)
+        result["_meta"] = {
+            "host": socket.gethostname(),
+            "cpus": os.cpu_count(),
+            "python": platform.python_version(),
+            "platform": platform.platform(),
+            "date": datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds"),
+            "seconds": round(seconds, 2),
+        }
+        (results_dir / f"{topic}.json").write_text(json.dumps(result, indent=1, sort_keys=True, default=str) + "\n")
+        print(f"{topic} ({seconds:.1f}s): {_summary(result)}", flush=True)
+    return 1 if failed else 0
+
+
+if __name__ == "__main__":
+    sys.exit(main(sys.argv[1:]))

@@ -1,0 +1,310 @@
+"""The `singer` command line (also `python -m singer`).
+
+    singer run [STAGE ...] [OVERRIDE ...] [--json] [--force STAGE] [--dry-run] [-m]
+    singer status [STAGE ...] [OVERRIDE ...] [--json]
+    singer lineage TARGET [OVERRIDE ...] [--json | --dot]
+    singer show TARGET [OVERRIDE ...] [--json]
+    singer verify [--json]
+    singer gc [--dry-run] [--keep N] [--json]
+    singer export TARGET PATH [OVERRIDE ...]
+    singer render ...            (delegates to singer.sim.render_cli.main)
+
+`--project DIR` (default: the current directory) works before or after the verb. An argument
+with `=` (or starting with `~`) is a Hydra override; anything else is a stage target.
+Exit codes: 0 success, 1 a stage failed (or verify found corruption), 2 bad input.
+
+Importing this module imports no heavy library: Hydra only when a config must be composed,
+pyarrow/mcap only in `show`.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import shutil
+import sys
+from pathlib import Path
+
+from singer.pipeline.errors import PipelineError
+
+
+def _split(items: list[str]) -> tuple[list[str], list[str]]:
+    targets, overrides = [], []
+    for item in items:
+        (overrides if ("=" in item or item.startswith("~")) else targets).append(item)
+    return targets, overrides
+
+
+def _project(args) -> str:
+    return str(Path(getattr(args, "project", None) or os.getcwd()).resolve())
+
+
+# ---- run ---------------------------------------------------------------------------------
+def cmd_run(args) -> int:
+    from singer.pipeline.config import expand_sweep
+    from singer.pipeline.engine import Project, Runner, assess, exit_code
+
+    targets, overrides = _split(args.items)
+    force = [f for group in (args.force or []) for f in group.split(",") if f]
+    members = expand_sweep(overrides) if args.multirun else [overrides]
+    everything: list[dict] = []
+    code = 0
+    for index, member in enumerate(members):
+        if args.multirun and not args.json:
+            print(f"== sweep {index + 1}/{len(members)}: {' '.join(member) or '(no overrides)'}", flush=True)
+        project = Project(_project(args), member)
+        if args.dry_run:
+            spec = project.spec
+            names = spec.resolve_targets(targets) if targets else list(spec.stages)
+            forced = set(spec.resolve_targets(force)) if force else set()
+            rows = assess(project, list(dict.fromkeys(names + sorted(forced))), forced)
+            project.close()
+            for row in rows:
+                status = "cached" if row.state == "fresh" else "would-run"
+                entry = {"stage": row.stage, "status": status, "seconds": 0.0, "key": row.key, "reasons": row.reasons}
+                if args.multirun:
+                    entry["overrides"] = member
+                everything.append(entry)
+                if not args.json:
+                    why = "; ".join(row.reasons) if row.reasons else ("never run" if row.state == "never-run" else "")
+                    print(f"{row.stage}  {status}" + (f"  ({why})" if why else ""), flush=True)
+            continue
+        echo = (lambda line: None) if args.json else None
+        results = Runner(project, echo=echo).run(targets or None, force or None)
+        for result in results:
+            entry = result.as_json()
+            if args.multirun:
+                entry["overrides"] = member
+            everything.append(entry)
+        code = max(code, exit_code(results), key=lambda c: (c == 2, c))
+    if args.json:
+        print(json.dumps(everything, indent=1))
+    return code
+
+
+# ---- status ------------------------------------------------------------------------------
+def cmd_status(args) -> int:
+    from singer.pipeline.engine import Project, assess
+
+    targets, overrides = _split(args.items)
+    project = Project(_project(args), overrides)
+    names = project.spec.resolve_targets(targets) if targets else None
+    rows = assess(project, names)
+    project.close()
+    if args.json:
+        print(json.dumps([{"stage": r.stage, "state": r.state, "reasons": r.reasons} for r in rows], indent=1))
+        return 0
+    width = max(len(r.stage) for r in rows) if rows else 0
+    for row in rows:
+        print(f"{row.stage.ljust(width)}  {row.state}")
+        for reason in row.reasons:
+            print(f"{' ' * width}    - {reason}")
+    return 0
+
+
+# ---- lineage, show, export ---------------------------------------------------------------
+def _resolve(args):
+    from singer.pipeline.targets import resolve
+
+    targets, overrides = _split(args.items)
+    if len(targets) != 1:
+        raise PipelineError(f"expected one TARGET (a stage, stage.out or a hash), got {targets or 'none'}")
+    target = resolve(_project(args), targets[0], overrides)
+    if target.note:
+        print(target.note, file=sys.stderr)
+    return target
+
+
+def cmd_lineage(args) -> int:
+    from singer.pipeline.lineage import format_dot, format_tree, lineage_tree
+    from singer.pipeline.targets import find_owner
+
+    target = _resolve(args)
+    store = target.store
+    record = target.record
+    if record is None:
+        owner = find_owner(store, target.object_hash)
+        if owner is None:
+            raise PipelineError(f"object {target.object_hash} is not an output of any run record (a sub-step file, or orphaned)")
+        record = owner[0]
+    tree = lineage_tree(store, record)
+    if args.dot:
+        print(format_dot(tree))
+    elif args.json:
+        print(json.dumps({"target": target.text, "lineage": tree}, indent=1, sort_keys=True))
+    else:
+        print("\n".join(format_tree(tree)))
+    return 0
+
+
+def cmd_show(args) -> int:
+    from singer.pipeline.inspect import format_text, show_entry
+
+    target = _resolve(args)
+    entries = [show_entry(label, out, target.store.object_path(out["hash"])) for label, out in target.outputs()]
+    if args.json:
+        doc = {"target": target.text, "outputs": entries}
+        if target.record is not None:
+            doc["key"] = target.record["key"]
+            doc["summary"] = target.record.get("summary", {})
+        print(json.dumps(doc, indent=1, default=str))
+        return 0
+    if target.record is not None:
+        rec = target.record
+        print(f"{target.stage}  key {rec['key'][:12]}  {rec.get('status')}  {rec.get('ended')}  {rec.get('wall_s', 0):.2f}s")
+        if rec.get("summary"):
+            print(f"  summary: {json.dumps(rec['summary'], sort_keys=True)}")
+    for entry in entries:
+        print(format_text(entry))
+    return 0
+
+
+def cmd_export(args) -> int:
+    target = _resolve(args)
+    outputs = target.outputs()
+    dest = Path(args.path)
+    if len(outputs) > 1:
+        dest.mkdir(parents=True, exist_ok=True)
+    for label, out in outputs:
+        path = dest
+        if dest.is_dir():
+            path = dest / (out.get("file") or out["hash"])
+        path.parent.mkdir(parents=True, exist_ok=True)
+        shutil.copyfile(target.store.object_path(out["hash"]), path)  # a writable copy
+        print(f"{label}  {out['hash'][:12]}  -> {path}")
+    return 0
+
+
+# ---- verify, gc --------------------------------------------------------------------------
+def _store(args):
+    from singer.store import Store
+
+    return Store.for_project(_project(args))
+
+
+def cmd_verify(args) -> int:
+    from singer.store.maintenance import verify
+
+    report = verify(_store(args))
+    if args.json:
+        print(json.dumps({"checked": report.checked, "corrupt": report.corrupt}, indent=1))
+    else:
+        for bad in report.corrupt:
+            owners = ", ".join(bad["owners"]) or "no run record"
+            print(f"corrupt  {bad['hash']}  ({owners})  quarantined to {bad['quarantined_to']}")
+        print(f"verified {report.checked} objects: {len(report.corrupt)} corrupt")
+        if report.corrupt:
+            print("the next `singer run` recomputes the stages that owned them")
+    return 1 if report.corrupt else 0
+
+
+def cmd_gc(args) -> int:
+    from singer.store.maintenance import gc
+
+    if args.keep < 1:
+        raise PipelineError("--keep must be at least 1")
+    report = gc(_store(args), keep=args.keep, dry_run=args.dry_run)
+    verb = "would delete" if args.dry_run else "deleted"
+    if args.json:
+        print(json.dumps({
+            "dry_run": report.dry_run, "kept_records": report.kept_records,
+            "records": report.deleted_records, "objects": report.deleted_objects,
+            "substeps": report.deleted_substeps, "bytes": report.freed_bytes,
+        }, indent=1))
+        return 0
+    if args.dry_run:
+        for key in report.deleted_records:
+            print(f"record   {key}")
+        for key in report.deleted_substeps:
+            print(f"substep  {key}")
+        for digest in report.deleted_objects:
+            print(f"object   {digest}")
+    print(f"kept {report.kept_records} records; {verb} {len(report.deleted_records)} records, "
+          f"{len(report.deleted_substeps)} sub-steps, {len(report.deleted_objects)} objects ({report.freed_bytes} bytes)")
+    return 0
+
+
+# ---- render ------------------------------------------------------------------------------
+def cmd_render(argv: list[str]) -> int:
+    import importlib
+
+    try:
+        render_cli = importlib.import_module("singer.sim.render_cli")
+    except ModuleNotFoundError as error:
+        if error.name in ("singer.sim.render_cli", "singer.sim"):
+            print("singer: error: `singer render` is unavailable: singer.sim.render_cli is not installed", file=sys.stderr)
+            return 2
+        raise
+    return int(render_cli.main(argv) or 0)
+
+
+# ---- parser ------------------------------------------------------------------------------
+def build_parser() -> argparse.ArgumentParser:
+    common = argparse.ArgumentParser(add_help=False)
+    common.add_argument("--project", metavar="DIR", default=argparse.SUPPRESS, help="project directory (default: current)")
+    parser = argparse.ArgumentParser(prog="singer", description="A reproducible, cached pipeline runner.", parents=[common])
+    sub = parser.add_subparsers(dest="verb", required=True, metavar="VERB")
+
+    p = sub.add_parser("run", parents=[common], help="run stages (all by default), skipping cached ones")
+    p.add_argument("items", nargs="*", metavar="STAGE|OVERRIDE")
+    p.add_argument("--json", action="store_true", help="print a JSON list of {stage, status, seconds, key}")
+    p.add_argument("--force", action="append", metavar="STAGE", help="re-run STAGE even if cached (repeatable)")
+    p.add_argument("--dry-run", action="store_true", help="say what would run and why; run nothing")
+    p.add_argument("-m", "--multirun", action="store_true", help="Hydra sweep: a=1,2 b=x,y runs every combination")
+    p.set_defaults(func=cmd_run)
+
+    p = sub.add_parser("status", parents=[common], help="each stage: fresh, stale (and why) or never-run")
+    p.add_argument("items", nargs="*", metavar="STAGE|OVERRIDE")
+    p.add_argument("--json", action="store_true")
+    p.set_defaults(func=cmd_status)
+
+    p = sub.add_parser("lineage", parents=[common], help="where an artifact came from")
+    p.add_argument("items", nargs="+", metavar="TARGET|OVERRIDE")
+    group = p.add_mutually_exclusive_group()
+    group.add_argument("--json", action="store_true")
+    group.add_argument("--dot", action="store_true")
+    p.set_defaults(func=cmd_lineage)
+
+    p = sub.add_parser("show", parents=[common], help="an artifact's summary")
+    p.add_argument("items", nargs="+", metavar="TARGET|OVERRIDE")
+    p.add_argument("--json", action="store_true")
+    p.set_defaults(func=cmd_show)
+
+    p = sub.add_parser("verify", parents=[common], help="re-hash every object; quarantine corrupt ones")
+    p.add_argument("--json", action="store_true")
+    p.set_defaults(func=cmd_verify)
+
+    p = sub.add_parser("gc", parents=[common], help="delete what no kept run record references")
+    p.add_argument("--dry-run", action="store_true", help="list what would be deleted")
+    p.add_argument("--keep", type=int, default=3, help="configurations kept per stage (default 3)")
+    p.add_argument("--json", action="store_true")
+    p.set_defaults(func=cmd_gc)
+
+    p = sub.add_parser("export", parents=[common], help="copy an artifact out of the store")
+    p.add_argument("items", nargs="+", metavar="TARGET|OVERRIDE")
+    p.add_argument("path", metavar="PATH")
+    p.set_defaults(func=cmd_export)
+
+    sub.add_parser("render", help="render views of a scene (singer.sim.render_cli)", add_help=False)
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    argv = list(sys.argv[1:] if argv is None else argv)
+    verb_at = next((i for i, a in enumerate(argv) if not a.startswith("-") and (i == 0 or argv[i - 1] != "--project")), None)
+    if verb_at is not None and argv[verb_at] == "render":
+        return cmd_render(argv[verb_at + 1:])
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    try:
+        return args.func(args)
+    except PipelineError as error:
+        print(f"singer: error: {error}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print("singer: interrupted", file=sys.stderr)
+        return 130
+    except BrokenPipeError:  # `singer ... | head`
+        os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
+        return 0

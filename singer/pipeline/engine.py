@@ -1,0 +1,591 @@
+"""The engine: load a project, compute stage keys, run what is not cached, record runs.
+
+A stage's key is the sha256 of the canonical JSON of its *material*::
+
+    {"format": FORMAT_VERSION, "stage": base name, "variant": variant or null,
+     "run": "module:function", "outs": {name: file}, "code": {relpath: sha256},
+     "params": {restricted config}, "seed": int, "inputs": {"stage.out": object sha256}}
+
+Inputs enter by content hash, so when an upstream stage re-runs and produces the same bytes
+its dependents keep their keys (early cutoff). The executor settings are not in the key:
+results must not depend on where they were computed.
+
+Run record (`artifacts/actions/<key>.json`): the material plus `key`, `status` ("ok" or
+"failed"), `outputs` {name: {"hash", "size", "file"}}, `inputs` {dep: {"hash", "key"}} (the
+producing record's key, for lineage), `started`/`ended` (UTC ISO), `wall_s`, `host`,
+`python`, `packages`, `overrides`, `summary`, `log` (object hash of the stage's log),
+`substeps` (keys used) and, on failure, `error` {"type", "message", "traceback",
+"bad_input"}. A failed stage stores no outputs.
+"""
+
+from __future__ import annotations
+
+import datetime as _dt
+import importlib
+import json
+import logging
+import os
+import platform
+import re
+import socket
+import sys
+import time
+import traceback
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Callable
+
+from singer.pipeline.config import ConfigView, compose_config, declared_tree, get_path, hydra_value, restrict
+from singer.pipeline.errors import PipelineError, is_bad_input
+from singer.pipeline.spec import PipelineSpec, Stage, load_spec, split_dep
+from singer.store import Store, sha256_json
+from singer.store.fsutil import remove_tree
+
+FORMAT_VERSION = 1
+_PACKAGES = [
+    "numpy", "scipy", "torch", "pyarrow", "hydra-core", "omegaconf", "numba", "ray",
+    "safetensors", "opencv-python-headless", "ompl", "casadi", "transformers", "mcap", "tqdm", "pyyaml",
+]
+
+
+def _now() -> str:
+    return _dt.datetime.now(_dt.timezone.utc).isoformat(timespec="milliseconds").replace("+00:00", "Z")
+
+
+_environment_cache: dict | None = None
+
+
+def environment() -> dict:
+    """Host, Python and package versions for run records (computed once per process)."""
+    global _environment_cache
+    if _environment_cache is None:
+        from importlib import metadata
+
+        packages = {}
+        for name in ["singer"] + _PACKAGES:
+            try:
+                packages[name] = metadata.version(name)
+            except metadata.PackageNotFoundError:
+                continue
+        _environment_cache = {
+            "host": socket.gethostname(),
+            "platform": platform.platform(),
+            "python": sys.version.split()[0],
+            "packages": packages,
+        }
+    return _environment_cache
+
+
+# ---- project loading ---------------------------------------------------------------------
+_project_paths: list[str] = []
+
+
+def _activate_project(root: Path) -> None:
+    """Put `root` first on sys.path and forget `stages` modules imported from another project."""
+    text = str(root)
+    for other in list(_project_paths):
+        if other != text and other in sys.path:
+            sys.path.remove(other)
+        _project_paths.remove(other)
+    if text in sys.path:
+        sys.path.remove(text)
+    sys.path.insert(0, text)
+    _project_paths.append(text)
+    loaded = sys.modules.get("stages")
+    if loaded is not None:
+        locations = [str(p) for p in getattr(loaded, "__path__", [])]
+        if not any(Path(p).resolve().parent == root for p in locations):
+            for name in [n for n in sys.modules if n == "stages" or n.startswith("stages.")]:
+                del sys.modules[name]
+    importlib.invalidate_caches()
+
+
+_BARE = re.compile(r"^[A-Za-z_][\w./\-]*$")
+
+
+def _override_text(key: str, value: Any) -> str:
+    if isinstance(value, str) and _BARE.match(value) and value.lower() not in ("true", "false", "null", "none", "nan", "inf"):
+        return f"{key}={value}"
+    return f"{key}={hydra_value(value)}"
+
+
+class Project:
+    """A project directory (pipeline.yaml, conf/, stages/) composed under some overrides."""
+
+    def __init__(self, root: str | os.PathLike, overrides: list[str] | tuple = (), store: Store | None = None):
+        self.root = Path(root).resolve()
+        if not self.root.is_dir():
+            raise PipelineError(f"project directory {self.root} does not exist")
+        self.overrides = list(overrides)
+        _activate_project(self.root)
+        self.spec: PipelineSpec = load_spec(self.root)
+        self.store = store or Store.for_project(self.root)
+        self.conf_dir = self.root / "conf"
+        cache = self.store.cache / "compose"
+        self.config = compose_config(self.conf_dir, self.overrides, cache)
+        seed = self.config.get("seed")
+        if not isinstance(seed, int) or isinstance(seed, bool):
+            raise PipelineError(f"config: `seed` must be a top-level integer, got {seed!r}")
+        self.seed = seed
+        self.stage_configs: dict[str, dict] = {}
+        for stage in self.spec.stages.values():
+            if stage.overrides:
+                for raw_key in stage.overrides:
+                    bare = raw_key.lstrip("+~")
+                    related = [p for p in stage.params if p == bare or p.startswith(bare + ".") or bare.startswith(p + ".")]
+                    if not related:
+                        raise PipelineError(
+                            f"pipeline.yaml: stage '{stage.name}': foreach override '{raw_key}' is outside the stage's "
+                            f"params ({', '.join(stage.params) or 'none'}), so the stage could not read it"
+                        )
+                extra = [_override_text(k, v) for k, v in stage.overrides.items()]
+                try:
+                    cfg = compose_config(self.conf_dir, self.overrides + extra, cache)
+                except PipelineError as error:
+                    raise PipelineError(f"pipeline.yaml: stage '{stage.name}': foreach overrides: {error}") from None
+            else:
+                cfg = self.config
+            for path in stage.params:
+                try:
+                    get_path(cfg, path)
+                except KeyError:
+                    raise PipelineError(
+                        f"pipeline.yaml: stage '{stage.name}': params path '{path}' is missing from the composed config"
+                    ) from None
+            if cfg.get("seed") != self.seed:
+                raise PipelineError(f"pipeline.yaml: stage '{stage.name}': foreach overrides may not change `seed`")
+            self.stage_configs[stage.name] = cfg
+        self.executor_config = dict(self.config.get("executor") or {})
+        self._code_memo: dict[str, dict[str, str]] = {}
+
+    # ---- keys ----------------------------------------------------------------------------
+    def code_hashes(self, stage: Stage) -> dict[str, str]:
+        out: dict[str, str] = {}
+        for rel in stage.code:
+            if rel not in self._code_memo:
+                self._code_memo[rel] = self._hash_code_path(rel)
+            out.update(self._code_memo[rel])
+        return dict(sorted(out.items()))
+
+    def _hash_code_path(self, rel: str) -> dict[str, str]:
+        path = self.root / rel
+        cache = self.store.stat_cache
+        if path.is_file():
+            return {Path(rel).as_posix(): cache.hash(path)}
+        if not path.is_dir():
+            raise PipelineError(f"pipeline.yaml: code path '{rel}' does not exist")
+        found: dict[str, str] = {}
+        for dirpath, dirnames, filenames in os.walk(path):
+            dirnames[:] = sorted(d for d in dirnames if not d.startswith(".") and d != "__pycache__")
+            for name in sorted(filenames):
+                if name.startswith(".") or name.endswith((".pyc", ".pyo")):
+                    continue
+                full = os.path.join(dirpath, name)
+                found[Path(os.path.relpath(full, self.root)).as_posix()] = cache.hash(full)
+        return found
+
+    def params(self, stage: Stage) -> dict:
+        return restrict(self.stage_configs[stage.name], stage.params)
+
+    def material(self, stage: Stage, inputs: dict[str, str]) -> dict:
+        return {
+            "format": FORMAT_VERSION,
+            "stage": stage.base,
+            "variant": stage.variant,
+            "run": stage.run,
+            "outs": dict(stage.outs),
+            "code": self.code_hashes(stage),
+            "params": self.params(stage),
+            "seed": self.seed,
+            "inputs": {dep: inputs[dep] for dep in stage.deps},
+        }
+
+    def cfg_view(self, stage: Stage) -> ConfigView:
+        paths = list(stage.params) + ["seed"]
+        data = restrict(self.stage_configs[stage.name], paths)
+        return ConfigView(data, declared_tree(paths), stage.name, list(stage.params))
+
+    def close(self) -> None:
+        self.store.stat_cache.save()
+
+
+def key_of(material: dict) -> str:
+    return sha256_json(material)
+
+
+# ---- assessment (status, dry-run) --------------------------------------------------------
+@dataclass
+class Assessment:
+    stage: str
+    state: str  # fresh | stale | never-run
+    reasons: list[str]
+    key: str | None
+    record: dict | None  # the complete record for `key`, when fresh
+
+
+def _flatten(value: Any, prefix: str = "") -> dict[str, Any]:
+    if isinstance(value, dict) and value:
+        out: dict[str, Any] = {}
+        for k, v in value.items():
+            out.update(_flatten(v, f"{prefix}{k}."))
+        return out
+    return {prefix[:-1]: value}
+
+
+def _short(value: Any) -> str:
+    text = json.dumps(value, sort_keys=True)
+    return text if len(text) <= 60 else text[:57] + "..."
+
+
+def diff_reasons(material: dict, previous: dict, unknown_inputs: dict[str, str]) -> list[str]:
+    """Human reasons why `material` differs from the `previous` run record."""
+    reasons: list[str] = []
+    if material["run"] != previous.get("run"):
+        reasons.append(f"run target changed: {previous.get('run')} -> {material['run']}")
+    if material["outs"] != previous.get("outs"):
+        reasons.append(f"outputs changed: {_short(previous.get('outs'))} -> {_short(material['outs'])}")
+    if material["seed"] != previous.get("seed"):
+        reasons.append(f"seed changed: {previous.get('seed')} -> {material['seed']}")
+    new_p, old_p = _flatten(material["params"]), _flatten(previous.get("params") or {})
+    for path in sorted(set(new_p) | set(old_p)):
+        if path not in old_p:
+            reasons.append(f"param {path} added: {_short(new_p[path])}")
+        elif path not in new_p:
+            reasons.append(f"param {path} removed (was {_short(old_p[path])})")
+        elif new_p[path] != old_p[path]:
+            reasons.append(f"param {path} changed: {_short(old_p[path])} -> {_short(new_p[path])}")
+    new_c, old_c = material["code"], previous.get("code") or {}
+    for path in sorted(set(new_c) | set(old_c)):
+        if path not in old_c:
+            reasons.append(f"code {path} added")
+        elif path not in new_c:
+            reasons.append(f"code {path} removed")
+        elif new_c[path] != old_c[path]:
+            reasons.append(f"code {path} changed")
+    old_inputs = {dep: v.get("hash") for dep, v in (previous.get("inputs") or {}).items()}
+    for dep, hash_ in material["inputs"].items():
+        if dep in unknown_inputs:
+            continue  # reported as "upstream will run first"
+        if dep not in old_inputs:
+            reasons.append(f"input {dep} added")
+        elif hash_ != old_inputs[dep]:
+            reasons.append(f"input {dep} changed ({old_inputs[dep][:12]} -> {hash_[:12]})")
+    for dep in sorted(set(old_inputs) - set(material["inputs"]) - set(unknown_inputs)):
+        reasons.append(f"input {dep} removed")
+    return reasons
+
+
+def assess(project: Project, names: list[str] | None = None, force: set[str] = frozenset()) -> list[Assessment]:
+    """Per stage (topological order): fresh / stale / never-run, and why."""
+    spec = project.spec
+    selected = spec.ancestors(names) if names else list(spec.stages)
+    store = project.store
+    results: dict[str, Assessment] = {}
+    for name in selected:
+        stage = spec.stages[name]
+        inputs: dict[str, str] = {}
+        unknown: dict[str, str] = {}
+        for dep in stage.deps:
+            producer, out = split_dep(dep)
+            upstream = results[producer]
+            if upstream.state == "fresh" and producer not in force:
+                inputs[dep] = upstream.record["outputs"][out]["hash"]
+            else:
+                unknown[dep] = producer
+        material = project.material(stage, {**inputs, **{d: None for d in unknown}})
+        key = None if unknown else key_of(material)
+        record = store.read_record(key) if key else None
+        ref = store.read_ref(name) or {}
+        previous = None
+        if ref.get("failed"):
+            previous = store.read_record(ref["failed"])
+            if previous and previous.get("key") != key:
+                previous = None
+        if previous is None and ref.get("key"):
+            previous = store.read_record(ref["key"])
+        reasons: list[str] = []
+        if name in force:
+            reasons.append("forced (--force)")
+        if key and name not in force and store.record_complete(record):
+            results[name] = Assessment(name, "fresh", [], key, record)
+            continue
+        waiting: dict[str, list[str]] = {}
+        for dep, producer in unknown.items():
+            waiting.setdefault(producer, []).append(split_dep(dep)[1])
+        for producer, outs in waiting.items():
+            reasons.append(f"upstream {producer} will run first ({', '.join(outs)})")
+        if record is not None and record.get("status") == "failed":
+            error = record.get("error") or {}
+            reasons.append(f"last run failed: {error.get('type', 'error')}: {error.get('message', '')}".rstrip())
+        elif record is not None:
+            missing = [n for n, o in record.get("outputs", {}).items() if not store.has_object(o["hash"])]
+            if missing:
+                reasons.append(f"output(s) {', '.join(missing)} missing from the store (quarantined by verify or removed by gc)")
+        if previous is not None and record is None:
+            reasons.extend(diff_reasons(material, previous, unknown))
+        if previous is None and not ref:
+            state = "never-run"
+        else:
+            state = "stale"
+            if not reasons:
+                reasons.append("no run record for this configuration")
+        results[name] = Assessment(name, state, reasons, key, None)
+    return [results[n] for n in selected]
+
+
+# ---- running -----------------------------------------------------------------------------
+@dataclass
+class StageResult:
+    stage: str
+    status: str  # ran | cached | failed | skipped
+    seconds: float
+    key: str | None
+    outputs: dict[str, str] = field(default_factory=dict)  # name -> hash
+    error: str | None = None
+    bad_input: bool = False
+
+    def as_json(self) -> dict:
+        return {"stage": self.stage, "status": self.status, "seconds": round(self.seconds, 3), "key": self.key}
+
+
+class _StageLogFormatter(logging.Formatter):
+    def format(self, record: logging.LogRecord) -> str:
+        stage = record.name.removeprefix("singer.stage.")
+        return f"[{stage}] {record.getMessage()}" + (f"\n{self.formatException(record.exc_info)}" if record.exc_info else "")
+
+
+_stderr_handler: logging.Handler | None = None
+
+
+def _stage_logger(name: str, log_file: Path) -> tuple[logging.Logger, logging.Handler]:
+    global _stderr_handler
+    parent = logging.getLogger("singer.stage")
+    if _stderr_handler is None:
+        _stderr_handler = logging.StreamHandler(sys.stderr)
+        _stderr_handler.setFormatter(_StageLogFormatter())
+        parent.addHandler(_stderr_handler)
+        parent.setLevel(logging.INFO)
+        parent.propagate = False
+    logger = logging.getLogger(f"singer.stage.{name}")
+    file_handler = logging.FileHandler(log_file, encoding="utf-8")
+    file_handler.setFormatter(logging.Formatter("%(asctime)s %(levelname)s %(message)s"))
+    logger.addHandler(file_handler)
+    return logger, file_handler
+
+
+_module_signatures: dict[str, tuple] = {}
+
+
+def _import_target(stage: Stage) -> Callable:
+    module_name, func_name = stage.run.split(":", 1)
+    loaded = sys.modules.get(module_name)
+    if loaded is not None and getattr(loaded, "__file__", None):
+        try:
+            st = os.stat(loaded.__file__)
+            if _module_signatures.get(module_name) != (st.st_mtime_ns, st.st_size):
+                del sys.modules[module_name]  # edited since imported (in-process reruns)
+        except OSError:
+            del sys.modules[module_name]
+    try:
+        module = importlib.import_module(module_name)
+    except Exception as error:
+        raise PipelineError(f"pipeline.yaml: stage '{stage.name}': run target '{stage.run}' does not import: {type(error).__name__}: {error}") from error
+    if getattr(module, "__file__", None):
+        st = os.stat(module.__file__)
+        _module_signatures[module_name] = (st.st_mtime_ns, st.st_size)
+    fn = getattr(module, func_name, None)
+    if not callable(fn):
+        raise PipelineError(f"pipeline.yaml: stage '{stage.name}': run target '{stage.run}': module has no function '{func_name}'")
+    return fn
+
+
+def _jsonable(value: Any) -> Any:
+    if hasattr(value, "tolist"):
+        return value.tolist()
+    if hasattr(value, "item"):
+        return value.item()
+    if isinstance(value, (set, frozenset)):
+        return sorted(value)
+    if isinstance(value, Path):
+        return str(value)
+    raise TypeError(f"{type(value).__name__} is not JSON-able")
+
+
+class Runner:
+    """Runs stages of one Project, printing one line per stage."""
+
+    def __init__(self, project: Project, echo: Callable[[str], None] | None = None, err: Callable[[str], None] | None = None):
+        self.project = project
+        self.store = project.store
+        self.echo = echo or (lambda line: print(line, flush=True))
+        self.err = err or (lambda line: print(line, file=sys.stderr, flush=True))
+
+    def run(self, targets: list[str] | None = None, force: list[str] | None = None) -> list[StageResult]:
+        spec = self.project.spec
+        names = spec.resolve_targets(targets) if targets else list(spec.stages)
+        forced = set(spec.resolve_targets(force)) if force else set()
+        names = list(dict.fromkeys(names + sorted(forced)))
+        order = spec.ancestors(names)
+        self.store.root.mkdir(parents=True, exist_ok=True)
+        self.store.clean_stale_staging()
+        results: dict[str, StageResult] = {}
+        try:
+            for name in order:
+                result = self._one(spec.stages[name], results, name in forced)
+                results[name] = result
+                line = f"{result.stage}  {result.status}  {result.seconds:.2f}s"
+                self.echo(line)
+                if result.error:
+                    self.err("\n".join("  " + l for l in result.error.rstrip().splitlines()))
+        finally:
+            self.project.close()
+            from singer.pipeline.executor import shutdown_ray
+
+            shutdown_ray()
+        return [results[n] for n in order]
+
+    def _one(self, stage: Stage, results: dict[str, StageResult], forced: bool) -> StageResult:
+        t0 = time.perf_counter()
+        blocked = [p for p in stage.dep_stages if results[p].status in ("failed", "skipped")]
+        if blocked:
+            return StageResult(stage.name, "skipped", 0.0, None)
+        inputs = {dep: results[split_dep(dep)[0]].outputs[split_dep(dep)[1]] for dep in stage.deps}
+        input_keys = {dep: results[split_dep(dep)[0]].key for dep in stage.deps}
+        material = self.project.material(stage, inputs)
+        key = key_of(material)
+        record = self.store.read_record(key)
+        if not forced and self.store.record_complete(record):
+            self.store.update_ref(stage.name, key, _now())
+            return self._cached(stage, key, record, t0)
+        lock = self.store.lock(key)
+        if not lock.acquire(blocking=False):
+            self.err(f"[{stage.name}] waiting for another run computing key {key[:12]}")
+            lock.acquire()
+        try:
+            record = self.store.read_record(key)
+            if not forced and self.store.record_complete(record):
+                self.store.update_ref(stage.name, key, _now())
+                return self._cached(stage, key, record, t0)
+            return self._execute(stage, key, material, inputs, input_keys, t0)
+        finally:
+            lock.release()
+
+    def _cached(self, stage: Stage, key: str, record: dict, t0: float) -> StageResult:
+        outputs = {n: o["hash"] for n, o in record["outputs"].items()}
+        return StageResult(stage.name, "cached", time.perf_counter() - t0, key, outputs)
+
+    def _execute(self, stage, key, material, inputs, input_keys, t0) -> StageResult:
+        project, store = self.project, self.store
+        workdir = store.new_staging_dir(f"stage-{key[:12]}")
+        log_file = workdir.parent / f"{workdir.name}.log"
+        logger, file_handler = _stage_logger(stage.name, log_file)
+        started = _now()
+        error_text = None
+        bad_input = False
+        error_info = None
+        outputs: dict[str, dict] = {}
+        ctx = None
+        from singer.pipeline.context import StageContext
+        from singer.pipeline.executor import make_executor
+
+        def executor_factory():
+            return make_executor(project.executor_config, project.root)
+
+        try:
+            fn = _import_target(stage)
+            input_files = {}
+            for dep in stage.deps:
+                producer, out = split_dep(dep)
+                input_files[dep] = project.spec.stages[producer].outs[out]
+            workers_cfg = project.executor_config.get("workers")
+            workers = workers_cfg if isinstance(workers_cfg, int) and workers_cfg > 0 else (os.cpu_count() or 1)
+            ctx = StageContext(
+                stage=stage, key=key, cfg=project.cfg_view(stage), seed=project.seed, store=store,
+                inputs=inputs, input_files=input_files, workdir=workdir,
+                executor_factory=executor_factory, workers=workers, log=logger,
+                project_dir=project.root,
+            )
+            fn(ctx)
+            ctx.close()
+            for name, file_name in stage.outs.items():
+                path = ctx.output_path(name)
+                if not path.is_file():
+                    raise PipelineError(f"stage '{stage.name}' did not write its output '{name}' ({file_name})")
+            summary = json.loads(json.dumps(ctx.summary, default=_jsonable, allow_nan=False))
+            for name, file_name in stage.outs.items():
+                digest, size = store.put_file(ctx.output_path(name))
+                outputs[name] = {"hash": digest, "size": size, "file": file_name}
+        except BaseException as error:  # noqa: BLE001 - a stage may raise anything; record it
+            if ctx is not None:
+                try:
+                    ctx.close()
+                except Exception:
+                    pass
+            if isinstance(error, KeyboardInterrupt):
+                self._finish_log(logger, file_handler)
+                for leftover in (workdir, log_file, workdir.parent / f"{workdir.name}.in"):
+                    remove_tree(leftover)
+                raise
+            bad_input = is_bad_input(error)
+            tb = "".join(traceback.format_exception(error))
+            error_info = {"type": type(error).__name__, "message": str(error), "traceback": tb, "bad_input": bad_input}
+            error_text = f"{type(error).__name__}: {error}" if bad_input else tb
+            summary = dict(ctx.summary) if ctx is not None else {}
+            try:
+                summary = json.loads(json.dumps(summary, default=_jsonable))
+            except (TypeError, ValueError):
+                summary = {}
+            outputs = {}
+        wall = time.perf_counter() - t0
+        self._finish_log(logger, file_handler)
+        log_hash = store.put_file(log_file)[0] if log_file.exists() else None
+        env = environment()
+        record = {
+            **material,
+            "key": key,
+            "status": "failed" if error_info else "ok",
+            "outputs": outputs,
+            "inputs": {dep: {"hash": inputs[dep], "key": input_keys[dep]} for dep in stage.deps},
+            "started": started,
+            "ended": _now(),
+            "wall_s": round(wall, 4),
+            "host": env["host"],
+            "platform": env["platform"],
+            "python": env["python"],
+            "packages": env["packages"],
+            "overrides": list(project.overrides),
+            "summary": summary,
+            "log": log_hash,
+            "substeps": list(dict.fromkeys(ctx.substeps_used)) if ctx is not None else [],
+        }
+        if error_info:
+            record["error"] = error_info
+        store.write_record(key, record)
+        remove_tree(workdir)
+        if ctx is not None:
+            ctx.remove_inputs()
+        if error_info:
+            store.mark_ref_failed(stage.name, key, record["ended"])
+            return StageResult(stage.name, "failed", wall, key, error=error_text, bad_input=bad_input)
+        store.update_ref(stage.name, key, record["ended"])
+        return StageResult(stage.name, "ran", wall, key, {n: o["hash"] for n, o in outputs.items()})
+
+    @staticmethod
+    def _finish_log(logger: logging.Logger, handler: logging.Handler) -> None:
+        logger.removeHandler(handler)
+        handler.close()
+
+
+def exit_code(results: list[StageResult]) -> int:
+    """0 all good; 2 when a failure was bad input (it takes precedence); 1 another failure."""
+    failed = [r for r in results if r.status == "failed"]
+    if any(r.bad_input for r in failed):
+        return 2
+    return 1 if failed else 0
+
+
+def run_pipeline(project_dir: str | os.PathLike, targets: list[str] | None = None, overrides: list[str] | None = None,
+                 force: list[str] | None = None, echo=None, err=None) -> list[StageResult]:
+    """In-process API: compose, run, return per-stage results (used by tests and `singer run`)."""
+    project = Project(project_dir, overrides or [])
+    return Runner(project, echo=echo or (lambda line: None), err=err or (lambda line: None)).run(targets, force)

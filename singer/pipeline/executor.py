@@ -1,0 +1,257 @@
+"""Executors behind `ctx.map`: inline, a local process pool, or Ray.
+
+* `workers == 1` (local): inline, in this process, no pool at all.
+* local, `workers > 1`: a `ProcessPoolExecutor` with the *spawn* start method (torch, numba
+  and OpenMP state is not fork-safe), created on the first `map` of a stage run, reused by
+  that stage's later `map` calls, shut down when the stage ends. Workers get the parent's
+  `sys.path`, so `stages.*` functions unpickle.
+* ray: `ray.init(address=...)` for an existing cluster (the project directory is shipped as
+  the job's working_dir), or a local Ray with `num_cpus=workers`; one task per item.
+
+Results always come back in item order; randomness must come from the item, never from the
+worker, so every executor gives the same results.
+"""
+
+from __future__ import annotations
+
+import os
+import sys
+from pathlib import Path
+from typing import Any, Callable, Iterable
+
+from singer.pipeline.errors import PipelineError
+from singer.pipeline.progress import progress
+
+
+def _init_worker(paths: list[str]) -> None:
+    for path in reversed(paths):
+        if path not in sys.path:
+            sys.path.insert(0, path)
+
+
+def _note(error: BaseException, index: int, item: Any) -> BaseException:
+    text = repr(item)
+    error.add_note(f"in ctx.map item {index}: {text[:200]}")
+    return error
+
+
+class Executor:
+    kind = "base"
+
+    def __init__(self, workers: int, project: Path):
+        self.workers = max(1, int(workers))
+        self.project = Path(project)
+
+    def map(self, fn: Callable, items: list, desc: str | None = None, log=None) -> list:
+        raise PipelineError(f"executor {self.kind} cannot map")
+
+    def close(self) -> None:
+        pass
+
+
+class InlineExecutor(Executor):
+    kind = "inline"
+
+    def map(self, fn, items, desc=None, log=None):
+        results = []
+        for index, item in enumerate(progress(items, total=len(items), desc=desc, log=log)):
+            try:
+                results.append(fn(item))
+            except Exception as error:
+                raise _note(error, index, item)
+        return results
+
+
+class ProcessExecutor(Executor):
+    kind = "local"
+
+    def __init__(self, workers: int, project: Path):
+        super().__init__(workers, project)
+        self._pool = None
+
+    def _ensure_pool(self):
+        if self._pool is None:
+            import multiprocessing
+            from concurrent.futures import ProcessPoolExecutor
+
+            paths = [str(self.project)] + [p for p in sys.path if p]
+            self._pool = ProcessPoolExecutor(
+                max_workers=self.workers,
+                mp_context=multiprocessing.get_context("spawn"),
+                initializer=_init_worker,
+                initargs=(paths,),
+            )
+        return self._pool
+
+    def map(self, fn, items, desc=None, log=None):
+        from concurrent.futures import as_completed
+
+        if not items:
+            return []
+        pool = self._ensure_pool()
+        futures = {pool.submit(fn, item): index for index, item in enumerate(items)}
+        results: list = [None] * len(items)
+        try:
+            for future in progress(as_completed(futures), total=len(items), desc=desc, log=log):
+                index = futures[future]
+                try:
+                    results[index] = future.result()
+                except Exception as error:
+                    raise _note(error, index, items[index])
+        except BaseException:
+            for future in futures:
+                future.cancel()
+            raise
+        return results
+
+    def close(self) -> None:
+        if self._pool is not None:
+            self._pool.shutdown(wait=True, cancel_futures=True)
+            self._pool = None
+
+
+_ray_started_here = False
+
+
+def _ray_call(project: str, module_name: str, qualname: str, item: Any) -> Any:
+    """Runs on a Ray worker: import `fn` from the project (not from the worker's cwd), call it.
+
+    Ray puts the driver's working directory first on a worker's sys.path, which may hold
+    another project's `stages/`; so the function travels by name and is imported here with
+    the project first on sys.path. On a remote cluster the project is the job's working_dir.
+    """
+    import importlib
+
+    root = project if os.path.isdir(project) else os.getcwd()
+    if sys.path[:1] != [root]:
+        if root in sys.path:
+            sys.path.remove(root)
+        sys.path.insert(0, root)
+    top = module_name.split(".", 1)[0]
+    loaded = sys.modules.get(top)
+    if loaded is not None:
+        locations = [os.path.dirname(str(p)) for p in getattr(loaded, "__path__", [])]
+        if locations and root not in locations:
+            for name in [n for n in sys.modules if n == top or n.startswith(top + ".")]:
+                del sys.modules[name]
+    fn: Any = importlib.import_module(module_name)
+    for part in qualname.split("."):
+        fn = getattr(fn, part)
+    return fn(item)
+
+
+class RayExecutor(Executor):
+    kind = "ray"
+
+    def __init__(self, workers: int, project: Path, address: str | None):
+        super().__init__(workers, project)
+        self.address = address
+        self._remote_cache: dict = {}
+
+    def _ensure_ray(self):
+        global _ray_started_here
+        import ray
+
+        if not ray.is_initialized():
+            if self.address:
+                runtime_env = {
+                    "working_dir": str(self.project),
+                    "excludes": ["artifacts/", ".venv/", ".git/", "**/__pycache__/"],
+                }
+                ray.init(address=self.address, runtime_env=runtime_env, include_dashboard=False, log_to_driver=True)
+            else:
+                pythonpath = os.pathsep.join([str(self.project)] + [p for p in sys.path if p])
+                ray.init(
+                    num_cpus=self.workers,
+                    include_dashboard=False,
+                    runtime_env={"env_vars": {"PYTHONPATH": pythonpath}},
+                    log_to_driver=True,
+                )
+            _ray_started_here = True
+        return ray
+
+    def map(self, fn, items, desc=None, log=None):
+        if not items:
+            return []
+        ray = self._ensure_ray()
+        remote = self._remote_cache.get("call")
+        if remote is None:
+            remote = self._remote_cache["call"] = ray.remote(_ray_call)
+        module_name, qualname = fn.__module__, fn.__qualname__
+        if module_name == "__main__" or "<locals>" in qualname:
+            raise PipelineError(f"ctx.map with executor=ray needs a module-level function, got {module_name}.{qualname}")
+        refs = [remote.remote(str(self.project), module_name, qualname, item) for item in items]
+        index_of = {ref: i for i, ref in enumerate(refs)}
+        pending = list(refs)
+
+        def finished():
+            nonlocal pending
+            while pending:
+                done, pending = ray.wait(pending, num_returns=1)
+                yield from done
+
+        try:
+            for ref in progress(finished(), total=len(items), desc=desc, log=log):
+                try:
+                    ray.get(ref)
+                except Exception as error:
+                    index = index_of[ref]
+                    cause = getattr(error, "cause", None)
+                    raise _note(cause if isinstance(cause, BaseException) else error, index, items[index])
+        except BaseException:
+            for ref in pending:
+                ray.cancel(ref, force=True)
+            raise
+        return ray.get(refs)
+
+
+def shutdown_ray() -> None:
+    """Stop the Ray runtime this process started (if any)."""
+    global _ray_started_here
+    if _ray_started_here:
+        import ray
+
+        ray.shutdown()
+        _ray_started_here = False
+
+
+def _ray_call(project: str, module_name: str, qualname: str, item: Any) -> Any:
+    """Runs on a Ray worker: import `fn` from the project (not from the worker's cwd), call it.
+
+    Ray puts the driver's working directory first on a worker's sys.path, which may hold
+    another project's `stages/`; so the function travels by name and is imported here with
+    the project first on sys.path. On a remote cluster the project is the job's working_dir.
+    """
+    import importlib
+
+    root = project if os.path.isdir(project) else os.getcwd()
+    if sys.path[:1] != [root]:
+        if root in sys.path:
+            sys.path.remove(root)
+        sys.path.insert(0, root)
+    top = module_name.split(".", 1)[0]
+    loaded = sys.modules.get(top)
+    if loaded is not None:
+        locations = [os.path.dirname(str(p)) for p in getattr(loaded, "__path__", [])]
+        if locations and root not in locations:
+            for name in [n for n in sys.modules if n == top or n.startswith(top + ".")]:
+                del sys.modules[name]
+    fn: Any = importlib.import_module(module_name)
+    for part in qualname.split("."):
+        fn = getattr(fn, part)
+    return fn(item)
+
+
+def make_executor(executor_cfg: dict | None, project: Path) -> Executor:
+    cfg = dict(executor_cfg or {})
+    kind = cfg.get("kind", "local")
+    workers = cfg.get("workers")
+    if workers is None:
+        workers = os.cpu_count() or 1
+    if not isinstance(workers, int) or isinstance(workers, bool) or workers < 1:
+        raise PipelineError(f"config: executor.workers must be a positive integer or null, got {workers!r}")
+    if kind == "local":
+        return InlineExecutor(1, project) if workers == 1 else ProcessExecutor(workers, project)
+    if kind == "ray":
+        return RayExecutor(workers, project, cfg.get("address"))
+    raise PipelineError(f"config: executor.kind must be 'local' or 'ray', got {kind!r}")

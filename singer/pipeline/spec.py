@@ -1,0 +1,320 @@
+"""pipeline.yaml: parsing, variant expansion and structural validation.
+
+Shape (keys other than these are an error, so a typo never silently disables something)::
+
+    stages:
+      NAME:
+        run: module:function        # called as fn(ctx); module imported from the project dir
+        code: [path, ...]           # files or folders (relative to the project) in the key
+        params: [dotted.path, ...]  # config subtrees the stage may read (ctx.cfg)
+        deps: [stage.out, ...]      # `stage@variant.out`; `${variant}` = this variant;
+                                    # `stage@*.out` = that output of every variant
+        outs: {name: file.name}     # outputs: name -> file name
+        foreach:                    # optional variants: name -> {dotted.key: value} overrides
+          small: {model.width: 8}   #   (Hydra override semantics: `+key` adds, groups work)
+        desc: free text             # optional
+
+A variant is addressed `NAME@VARIANT`, its outputs `NAME@VARIANT.OUT`.
+"""
+
+from __future__ import annotations
+
+import importlib.util
+import re
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import yaml
+
+from singer.pipeline.errors import PipelineError
+
+STAGE_KEYS = {"run", "code", "params", "deps", "outs", "foreach", "desc"}
+TOP_KEYS = {"stages"}
+NAME_RE = re.compile(r"^[A-Za-z_][A-Za-z0-9_\-]*$")
+RUN_RE = re.compile(r"^[A-Za-z_][\w.]*:[A-Za-z_]\w*$")
+DEP_RE = re.compile(r"^(?P<stage>[A-Za-z_][A-Za-z0-9_\-]*)(@(?P<variant>[A-Za-z0-9_\-]+|\*))?\.(?P<out>[A-Za-z_][\w\-]*)$")
+
+_Loader = getattr(yaml, "CSafeLoader", yaml.SafeLoader)
+
+
+_VARIANT_TOKEN = "SINGERVARIANTx9q"
+
+
+def _restore_variant(value: Any) -> Any:
+    if isinstance(value, str):
+        return value.replace(_VARIANT_TOKEN, "${variant}")
+    if isinstance(value, list):
+        return [_restore_variant(v) for v in value]
+    if isinstance(value, dict):
+        return {_restore_variant(k): _restore_variant(v) for k, v in value.items()}
+    return value
+
+
+def _check_duplicate_keys(node, path: list[str]) -> None:
+    """PyYAML keeps the last of two equal keys silently; two outputs with one name must fail."""
+    if isinstance(node, yaml.MappingNode):
+        seen: dict[str, int] = {}
+        for key_node, value_node in node.value:
+            key = key_node.value if isinstance(key_node, yaml.ScalarNode) else str(key_node)
+            if key in seen:
+                where = ".".join(path) or "top level"
+                stage = path[1] if len(path) >= 2 and path[0] == "stages" else (key if path == ["stages"] else None)
+                raise _fail(
+                    stage,
+                    f"duplicate key '{key}' in {where} (lines {seen[key] + 1} and {key_node.start_mark.line + 1})",
+                )
+            seen[key] = key_node.start_mark.line
+            _check_duplicate_keys(value_node, path + [key])
+    elif isinstance(node, yaml.SequenceNode):
+        for index, item in enumerate(node.value):
+            _check_duplicate_keys(item, path + [str(index)])
+
+
+@dataclass
+class Stage:
+    """One runnable stage: a plain stage, or one variant of a `foreach` stage."""
+
+    name: str  # "train@small" or "square"
+    base: str  # "train"
+    variant: str | None
+    run: str
+    code: list[str]
+    params: list[str]
+    deps: list[str]  # resolved: "square.table", "train@small.weights"
+    dep_templates: dict[str, str]  # as written -> resolved, for ctx.input lookups
+    outs: dict[str, str]
+    overrides: dict[str, Any] = field(default_factory=dict)
+    desc: str | None = None
+
+    @property
+    def dep_stages(self) -> list[str]:
+        return sorted({split_dep(d)[0] for d in self.deps})
+
+
+def split_dep(dep: str) -> tuple[str, str]:
+    """'train@small.weights' -> ('train@small', 'weights')."""
+    stage, _, out = dep.rpartition(".")
+    return stage, out
+
+
+@dataclass
+class PipelineSpec:
+    path: Path
+    stages: dict[str, Stage]  # expanded, in topological order
+    bases: dict[str, list[str]]  # base name -> its stage names (variants, or itself)
+
+    def resolve_targets(self, names: list[str]) -> list[str]:
+        """Stage names for CLI targets: 'train' means every variant; 'train@small' one."""
+        out: list[str] = []
+        for name in names:
+            if name in self.stages:
+                out.append(name)
+            elif name in self.bases:
+                out.extend(self.bases[name])
+            else:
+                raise PipelineError(f"unknown stage '{name}' (stages: {', '.join(self.stages)})")
+        return out
+
+    def ancestors(self, names: list[str]) -> list[str]:
+        """`names` and everything they depend on, in topological order."""
+        needed: set[str] = set()
+        stack = list(names)
+        while stack:
+            name = stack.pop()
+            if name in needed:
+                continue
+            needed.add(name)
+            stack.extend(self.stages[name].dep_stages)
+        return [n for n in self.stages if n in needed]
+
+    def descendants(self, name: str) -> set[str]:
+        found = {name}
+        for other in self.stages.values():  # topological order: one pass suffices
+            if any(d in found for d in other.dep_stages):
+                found.add(other.name)
+        found.discard(name)
+        return found
+
+
+def _fail(stage: str | None, message: str) -> PipelineError:
+    return PipelineError(f"pipeline.yaml: stage '{stage}': {message}" if stage else f"pipeline.yaml: {message}")
+
+
+def _str_list(stage: str, key: str, value: Any) -> list[str]:
+    if value is None:
+        return []
+    if isinstance(value, str):
+        value = [value]
+    if not isinstance(value, list) or not all(isinstance(v, str) and v for v in value):
+        raise _fail(stage, f"`{key}` must be a list of strings, got {value!r}")
+    return list(value)
+
+
+def load_spec(project: Path, check_imports: bool = True) -> PipelineSpec:
+    """Parse and validate `<project>/pipeline.yaml` (everything but config params)."""
+    path = project / "pipeline.yaml"
+    try:
+        text = path.read_text()
+    except OSError as error:
+        raise PipelineError(f"cannot read {path}: {error.strerror}") from None
+    # `${variant}` would end a YAML flow list (`deps: [bc@${variant}.weights]`): hide the
+    # braces from the YAML parser and put them back in every string afterwards.
+    text = text.replace("${variant}", _VARIANT_TOKEN)
+    try:
+        _check_duplicate_keys(yaml.compose(text, Loader=_Loader), [])
+        raw = _restore_variant(yaml.load(text, Loader=_Loader))
+    except yaml.YAMLError as error:
+        raise PipelineError(f"pipeline.yaml is not valid YAML: {error}".replace(_VARIANT_TOKEN, "${variant}")) from None
+    if not isinstance(raw, dict) or "stages" not in raw:
+        raise _fail(None, "must be a mapping with a `stages:` key")
+    unknown = set(raw) - TOP_KEYS
+    if unknown:
+        raise _fail(None, f"unknown top-level key(s): {', '.join(sorted(map(str, unknown)))}")
+    stages_raw = raw["stages"]
+    if not isinstance(stages_raw, dict) or not stages_raw:
+        raise _fail(None, "`stages:` must be a non-empty mapping")
+
+    # Pass 1: each definition on its own.
+    definitions: dict[str, dict] = {}
+    for base, body in stages_raw.items():
+        if not isinstance(base, str) or not NAME_RE.match(base):
+            raise _fail(str(base), "a stage name must match [A-Za-z_][A-Za-z0-9_-]*")
+        if not isinstance(body, dict):
+            raise _fail(base, "must be a mapping")
+        unknown = set(body) - STAGE_KEYS
+        if unknown:
+            raise _fail(base, f"unknown key(s) {', '.join(sorted(map(str, unknown)))} (allowed: {', '.join(sorted(STAGE_KEYS))})")
+        run = body.get("run")
+        if not isinstance(run, str) or not RUN_RE.match(run):
+            raise _fail(base, f"`run` must be 'module:function', got {run!r}")
+        code = _str_list(base, "code", body.get("code"))
+        for rel in code:
+            if not (project / rel).exists():
+                raise _fail(base, f"code path '{rel}' does not exist")
+        params = _str_list(base, "params", body.get("params"))
+        deps = _str_list(base, "deps", body.get("deps"))
+        outs = body.get("outs") or {}
+        if not isinstance(outs, dict) or not all(isinstance(k, str) and isinstance(v, str) for k, v in outs.items()):
+            raise _fail(base, f"`outs` must map output names to file names, got {outs!r}")
+        files_seen: dict[str, str] = {}
+        for out_name, file_name in outs.items():
+            if not re.match(r"^[A-Za-z_][\w\-]*$", out_name):
+                raise _fail(base, f"output name '{out_name}' must match [A-Za-z_][A-Za-z0-9_-]*")
+            if not file_name or "/" in file_name or file_name in (".", ".."):
+                raise _fail(base, f"output '{out_name}': file name '{file_name}' must be a plain file name")
+            if file_name in files_seen:
+                raise _fail(base, f"outputs '{files_seen[file_name]}' and '{out_name}' have one file name '{file_name}'")
+            files_seen[file_name] = out_name
+        foreach = body.get("foreach")
+        variants: dict[str, dict] | None = None
+        if foreach is not None:
+            if isinstance(foreach, list):
+                foreach = {v: {} for v in foreach}
+            if not isinstance(foreach, dict) or not foreach:
+                raise _fail(base, "`foreach` must map variant names to override mappings")
+            variants = {}
+            for variant, overrides in foreach.items():
+                if not isinstance(variant, str) or not re.match(r"^[A-Za-z0-9_\-]+$", variant):
+                    raise _fail(base, f"variant name {variant!r} must match [A-Za-z0-9_-]+")
+                if overrides is None:
+                    overrides = {}
+                if not isinstance(overrides, dict) or not all(isinstance(k, str) for k in overrides):
+                    raise _fail(f"{base}@{variant}", f"overrides must be a mapping of dotted keys, got {overrides!r}")
+                variants[variant] = overrides
+        elif any("${variant}" in d for d in deps):
+            raise _fail(base, "`${variant}` in deps, but the stage has no `foreach`")
+        desc = body.get("desc")
+        if desc is not None and not isinstance(desc, str):
+            raise _fail(base, "`desc` must be a string")
+        if check_imports:
+            _check_run_target(project, base, run)
+        definitions[base] = dict(run=run, code=code, params=params, deps=deps, outs=outs, variants=variants, desc=desc)
+
+    # Pass 2: expand variants, resolve deps.
+    bases: dict[str, list[str]] = {}
+    for base, d in definitions.items():
+        bases[base] = [f"{base}@{v}" for v in d["variants"]] if d["variants"] is not None else [base]
+    expanded: dict[str, Stage] = {}
+    for base, d in definitions.items():
+        for name in bases[base]:
+            variant = name.split("@", 1)[1] if "@" in name else None
+            resolved: list[str] = []
+            templates: dict[str, str] = {}
+            for template in d["deps"]:
+                dep = template.replace("${variant}", variant) if variant else template
+                for one in _expand_dep(name, dep, definitions, bases):
+                    if one not in resolved:
+                        resolved.append(one)
+                    templates.setdefault(template, one)
+            expanded[name] = Stage(
+                name=name,
+                base=base,
+                variant=variant,
+                run=d["run"],
+                code=d["code"],
+                params=d["params"],
+                deps=resolved,
+                dep_templates=templates,
+                outs=dict(d["outs"]),
+                overrides=dict(d["variants"][variant]) if variant else {},
+                desc=d["desc"],
+            )
+    order = _topological_order(expanded)
+    return PipelineSpec(path=path, stages={n: expanded[n] for n in order}, bases=bases)
+
+
+def _expand_dep(stage: str, dep: str, definitions: dict, bases: dict) -> list[str]:
+    match = DEP_RE.match(dep)
+    if not match:
+        raise _fail(stage, f"dep '{dep}' must look like 'stage.output' or 'stage@variant.output'")
+    base, variant, out = match["stage"], match["variant"], match["out"]
+    if base not in definitions:
+        raise _fail(stage, f"dep '{dep}': unknown stage '{base}'")
+    target = definitions[base]
+    if out not in target["outs"]:
+        raise _fail(stage, f"dep '{dep}': stage '{base}' has no output '{out}' (outputs: {', '.join(target['outs']) or 'none'})")
+    if target["variants"] is None:
+        if variant is not None:
+            raise _fail(stage, f"dep '{dep}': stage '{base}' has no variants")
+        return [f"{base}.{out}"]
+    if variant is None:
+        raise _fail(stage, f"dep '{dep}': stage '{base}' has variants; name one ({', '.join(bases[base])}) or use '{base}@*.{out}'")
+    if variant == "*":
+        return [f"{name}.{out}" for name in bases[base]]
+    if variant not in target["variants"]:
+        raise _fail(stage, f"dep '{dep}': stage '{base}' has no variant '{variant}' (variants: {', '.join(target['variants'])})")
+    return [f"{base}@{variant}.{out}"]
+
+
+def _topological_order(stages: dict[str, Stage]) -> list[str]:
+    """Kahn's algorithm, ties broken by declaration order; a cycle is reported by its path."""
+    order: list[str] = []
+    state: dict[str, int] = {}  # 1 visiting, 2 done
+
+    def visit(name: str, path: list[str]) -> None:
+        if state.get(name) == 2:
+            return
+        if state.get(name) == 1:
+            cycle = path[path.index(name):] + [name]
+            raise _fail(cycle[0], f"dependency cycle: {' -> '.join(cycle)}")
+        state[name] = 1
+        for dep in stages[name].dep_stages:
+            visit(dep, path + [name])
+        state[name] = 2
+        order.append(name)
+
+    for name in stages:
+        visit(name, [])
+    return order
+
+
+def _check_run_target(project: Path, stage: str, run: str) -> None:
+    """The module must be findable without executing it (cheap: a no-op run imports nothing)."""
+    module = run.split(":", 1)[0]
+    try:
+        spec = importlib.util.find_spec(module)
+    except (ImportError, ValueError) as error:
+        raise _fail(stage, f"run target '{run}' does not import: {error}") from None
+    if spec is None:
+        raise _fail(stage, f"run target '{run}' does not import: no module named '{module}' (looked in {project} and sys.path)")

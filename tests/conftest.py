@@ -1,0 +1,68 @@
+"""Shared fixtures: a fresh copy of the engine's toy project, and ways to run `singer` on it."""
+
+from __future__ import annotations
+
+import os
+import shutil
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+TOY_PROJECT = Path(__file__).parent / "pipeline" / "toy_project"
+REPO = Path(__file__).resolve().parents[1]
+
+
+@pytest.fixture
+def toy(tmp_path, monkeypatch) -> Path:
+    """A copy of tests/pipeline/toy_project in tmp_path; $TOY_CALL_LOG counts stage calls."""
+    project = tmp_path / "toy"
+    shutil.copytree(TOY_PROJECT, project, ignore=shutil.ignore_patterns("artifacts", "__pycache__"))
+    monkeypatch.setenv("TOY_CALL_LOG", str(tmp_path / "calls.log"))
+    monkeypatch.delenv("SINGER_STORE", raising=False)
+    return project
+
+
+def _calls(project: Path) -> list[str]:
+    """Stage (and sub-step) executions logged by the toy stages so far."""
+    log = project.parent / "calls.log"
+    return log.read_text().split() if log.exists() else []
+
+
+def _singer(project: Path, *args: str, check: int | None = None, timeout: float = 120) -> subprocess.CompletedProcess:
+    """`python -m singer --project PROJECT ARGS...` in a subprocess."""
+    env = dict(os.environ)
+    env["PYTHONPATH"] = str(REPO) + os.pathsep + env.get("PYTHONPATH", "")
+    proc = subprocess.run(
+        [sys.executable, "-m", "singer", "--project", str(project), *args],
+        capture_output=True, text=True, env=env, timeout=timeout,
+    )
+    if check is not None:
+        assert proc.returncode == check, f"exit {proc.returncode}\nstdout:\n{proc.stdout}\nstderr:\n{proc.stderr}"
+    return proc
+
+
+def _run_statuses(project: Path, *items: str, force=None) -> dict[str, str]:
+    """In-process `singer run`: {stage: ran|cached|failed|skipped}."""
+    from singer.pipeline.engine import run_pipeline
+
+    targets = [i for i in items if "=" not in i]
+    overrides = [i for i in items if "=" in i]
+    results = run_pipeline(project, targets or None, overrides, force=force)
+    return {r.stage: r.status for r in results}
+
+
+@pytest.fixture
+def calls():
+    return _calls
+
+
+@pytest.fixture
+def singer():
+    return _singer
+
+
+@pytest.fixture
+def run_statuses():
+    return _run_statuses

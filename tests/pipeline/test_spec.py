@@ -1,0 +1,97 @@
+"""Every bad pipeline.yaml case is a PipelineError naming the stage and the problem (exit 2)."""
+
+from __future__ import annotations
+
+import pytest
+
+from singer.pipeline.engine import Project
+from singer.pipeline.errors import PipelineError
+
+GOOD_A = "  a:\n    run: stages.toy:make_numbers\n    params: [numbers]\n    outs: {table: n.parquet}\n"
+
+CASES = {
+    "unknown stage key": (
+        "stages:\n  a:\n    run: stages.toy:make_numbers\n    outz: {table: n.parquet}\n",
+        ["'a'", "unknown key", "outz"],
+    ),
+    "unknown top-level key": ("stagez: {}\nstages:\n" + GOOD_A, ["unknown top-level key", "stagez"]),
+    "unknown stage in deps": (
+        "stages:\n" + GOOD_A + "  b:\n    run: stages.toy:square\n    deps: [nope.table]\n    outs: {t: t.parquet}\n",
+        ["'b'", "unknown stage 'nope'"],
+    ),
+    "unknown output in deps": (
+        "stages:\n" + GOOD_A + "  b:\n    run: stages.toy:square\n    deps: [a.rows]\n    outs: {t: t.parquet}\n",
+        ["'b'", "no output 'rows'"],
+    ),
+    "cycle": (
+        "stages:\n"
+        "  a:\n    run: stages.toy:square\n    deps: [b.t]\n    outs: {t: a.parquet}\n"
+        "  b:\n    run: stages.toy:square\n    deps: [a.t]\n    outs: {t: b.parquet}\n",
+        ["cycle", "a -> b -> a"],
+    ),
+    "two outputs with one name": (
+        "stages:\n  a:\n    run: stages.toy:make_numbers\n    outs:\n      table: n.parquet\n      table: m.parquet\n",
+        ["'a'", "duplicate key 'table'"],
+    ),
+    "two outputs with one file": (
+        "stages:\n  a:\n    run: stages.toy:make_numbers\n    outs: {table: n.parquet, other: n.parquet}\n",
+        ["'a'", "one file name"],
+    ),
+    "run target does not import": (
+        "stages:\n  a:\n    run: stages.missing:make_numbers\n    outs: {table: n.parquet}\n",
+        ["'a'", "does not import", "stages.missing"],
+    ),
+    "run target malformed": ("stages:\n  a:\n    run: stages.toy.make_numbers\n    outs: {t: n.json}\n", ["'a'", "module:function"]),
+    "params path missing from config": (
+        "stages:\n  a:\n    run: stages.toy:make_numbers\n    params: [numbers.nothing]\n    outs: {table: n.parquet}\n",
+        ["'a'", "numbers.nothing", "missing from the composed config"],
+    ),
+    "code path does not exist": (
+        "stages:\n  a:\n    run: stages.toy:make_numbers\n    code: [stages/gone.py]\n    outs: {table: n.parquet}\n",
+        ["'a'", "stages/gone.py", "does not exist"],
+    ),
+    "variant dep without a variant": (
+        "stages:\n  t:\n    foreach: {x: {}, y: {}}\n    run: stages.toy:train\n    outs: {w: w.json}\n"
+        "  e:\n    run: stages.toy:evaluate\n    deps: [t.w]\n    outs: {s: s.json}\n",
+        ["'e'", "has variants"],
+    ),
+    "variant placeholder outside foreach": (
+        "stages:\n" + GOOD_A + "  e:\n    run: stages.toy:evaluate\n    deps:\n      - a@${variant}.table\n    outs: {s: s.json}\n",
+        ["'e'", "${variant}"],
+    ),
+    "foreach override of an unknown key": (
+        "stages:\n  t:\n    foreach: {x: {model.nope: 1}}\n    run: stages.toy:train\n    params: [model]\n    outs: {w: w.json}\n",
+        ["'t@x'", "model.nope"],
+    ),
+    "foreach override outside params": (
+        "stages:\n  t:\n    foreach: {x: {numbers.count: 1}}\n    run: stages.toy:train\n    params: [model]\n    outs: {w: w.json}\n",
+        ["'t@x'", "numbers.count", "outside the stage's params"],
+    ),
+    "not yaml": ("stages: [a, b\n", ["not valid YAML"]),
+}
+
+
+@pytest.mark.parametrize("case", sorted(CASES))
+def test_bad_pipeline_yaml(toy, case):
+    text, fragments = CASES[case]
+    (toy / "pipeline.yaml").write_text(text)
+    with pytest.raises(PipelineError) as caught:
+        Project(toy)
+    message = str(caught.value)
+    for fragment in fragments:
+        assert fragment in message, f"{case}: {fragment!r} not in {message!r}"
+
+
+def test_missing_function_in_an_importable_module_fails_at_run_with_exit_2(toy):
+    from singer.pipeline.engine import exit_code, run_pipeline
+
+    (toy / "pipeline.yaml").write_text("stages:\n  a:\n    run: stages.toy:no_such_function\n    outs: {t: t.json}\n")
+    results = run_pipeline(toy)
+    assert results[0].status == "failed" and "no function 'no_such_function'" in results[0].error
+    assert exit_code(results) == 2
+
+
+def test_bad_pipeline_yaml_exits_2_from_the_cli(toy, singer):
+    (toy / "pipeline.yaml").write_text(CASES["cycle"][0])
+    proc = singer(toy, "run", check=2)
+    assert "cycle" in proc.stderr

@@ -1,0 +1,3 @@
+kind: ray
+workers: 2
+address: null

@@ -1,0 +1,3 @@
+# @package _global_
+numbers:
+  count: 5

@@ -1,0 +1,143 @@
+"""The `singer` command line: verbs, output formats, JSON shapes, exit codes."""
+
+from __future__ import annotations
+
+import importlib.util
+import json
+import re
+import subprocess
+import sys
+
+
+def test_run_prints_one_line_per_stage_then_json_when_cached(toy, singer):
+    proc = singer(toy, "run", check=0)
+    lines = proc.stdout.strip().splitlines()
+    assert len(lines) == 8
+    for line in lines:
+        assert re.fullmatch(r"\S+  ran  \d+\.\d\ds", line), line
+    rows = json.loads(singer(toy, "run", "--json", check=0).stdout)
+    assert [set(r) for r in rows] == [{"stage", "status", "seconds", "key"}] * 8
+    assert {r["status"] for r in rows} == {"cached"}
+    assert all(len(r["key"]) == 64 for r in rows)
+
+
+def test_run_targets_only_needed_stages_and_force(toy, singer):
+    rows = json.loads(singer(toy, "run", "square", "--json", check=0).stdout)
+    assert [r["stage"] for r in rows] == ["make_numbers", "square"]
+    rows = json.loads(singer(toy, "run", "square", "--force", "square", "--json", check=0).stdout)
+    assert [(r["stage"], r["status"]) for r in rows] == [("make_numbers", "cached"), ("square", "ran")]
+
+
+def test_dry_run_says_what_would_run_and_why(toy, singer):
+    singer(toy, "run", "square", check=0)
+    proc = singer(toy, "run", "--dry-run", "square", "square.power=4", check=0)
+    assert "make_numbers  cached" in proc.stdout
+    assert "square  would-run" in proc.stdout and "square.power changed: 2 -> 4" in proc.stdout
+    rows = json.loads(singer(toy, "status", "--json", check=0).stdout)
+    assert {r["stage"]: r["state"] for r in rows}["square"] == "fresh"  # nothing ran
+
+
+def test_status_json_shape_and_reasons(toy, singer):
+    rows = json.loads(singer(toy, "status", "--json", check=0).stdout)
+    assert [set(r) for r in rows] == [{"stage", "state", "reasons"}] * 8
+    assert {r["state"] for r in rows} == {"never-run"}
+    singer(toy, "run", check=0)
+    rows = {r["stage"]: r for r in json.loads(singer(toy, "status", "model.depth=3", "--json", check=0).stdout)}
+    assert rows["square"]["state"] == "fresh"
+    assert rows["train@small"]["state"] == "stale"
+    assert "param model.depth changed: 2 -> 3" in rows["train@small"]["reasons"]
+    text = singer(toy, "status", "model.depth=3", check=0).stdout
+    assert "param model.depth changed: 2 -> 3" in text
+
+
+def test_multirun_sweep_shares_cached_stages(toy, singer):
+    proc = singer(toy, "run", "-m", "square", "square.power=2,3", "--json", check=0)
+    rows = json.loads(proc.stdout)
+    assert [(r["stage"], r["status"], r["overrides"]) for r in rows] == [
+        ("make_numbers", "ran", ["square.power=2"]),
+        ("square", "ran", ["square.power=2"]),
+        ("make_numbers", "cached", ["square.power=3"]),
+        ("square", "ran", ["square.power=3"]),
+    ]
+
+
+def test_show_parquet_json_and_stage(toy, singer):
+    singer(toy, "run", check=0)
+    doc = json.loads(singer(toy, "show", "square.table", "--json", check=0).stdout)
+    assert doc["target"] == "square.table"
+    (out,) = doc["outputs"]
+    assert out["name"] == "table" and out["format"] == "parquet"
+    assert out["rows"] == 20 and out["columns"] == ["x", "y"]
+    assert len(out["hash"]) == 64 and out["size"] > 0
+    doc = json.loads(singer(toy, "show", "train@large", "--json", check=0).stdout)
+    (out,) = doc["outputs"]
+    assert out["format"] == "json" and out["content"]["width"] == 64
+    text = singer(toy, "show", "square", check=0).stdout
+    assert "rows: 20" in text and "x: int64" in text
+    by_hash = json.loads(singer(toy, "show", out["hash"][:12], "--json", check=0).stdout)
+    assert by_hash["outputs"][0]["hash"] == out["hash"]
+
+
+def test_show_falls_back_to_the_newest_run_when_config_differs(toy, singer):
+    singer(toy, "run", "square", check=0)
+    proc = singer(toy, "show", "square", "square.power=9", check=0)
+    assert "not fresh for the current config" in proc.stderr
+
+
+def test_lineage_text_json_dot(toy, singer):
+    singer(toy, "run", check=0)
+    text = singer(toy, "lineage", "evaluate@small.score", check=0).stdout
+    for fragment in ("evaluate@small", "train@small", "square", "make_numbers", "numbers.count=20", "stages/toy.py"):
+        assert fragment in text
+    doc = json.loads(singer(toy, "lineage", "compare", "--json", check=0).stdout)
+    tree = doc["lineage"]
+    assert tree["name"] == "compare"
+    producers = {i["dep"]: i["producer"]["name"] for i in tree["inputs"]}
+    assert producers == {"evaluate@small.score": "evaluate@small", "evaluate@large.score": "evaluate@large"}
+    digest = json.loads(singer(toy, "show", "square.table", "--json", check=0).stdout)["outputs"][0]["hash"]
+    by_hash = json.loads(singer(toy, "lineage", digest, "--json", check=0).stdout)["lineage"]
+    assert by_hash["name"] == "square" and by_hash["inputs"][0]["producer"]["name"] == "make_numbers"
+    dot = singer(toy, "lineage", "square", "--dot", check=0).stdout
+    assert dot.startswith("digraph") and "make_numbers" in dot
+
+
+def test_export_copies_an_artifact(toy, singer, tmp_path):
+    singer(toy, "run", "train@small", check=0)
+    dest = tmp_path / "w.json"
+    singer(toy, "export", "train@small.weights", str(dest), check=0)
+    assert json.loads(dest.read_text())["width"] == 8
+    folder = tmp_path / "out"
+    folder.mkdir()
+    singer(toy, "export", "square", str(folder), check=0)
+    assert (folder / "squares.parquet").read_bytes()[:4] == b"PAR1"
+
+
+def test_exit_codes(toy, singer):
+    assert "model.widt" in singer(toy, "run", "model.widt=3", check=2).stderr
+    assert "profile" in singer(toy, "run", "profile=nope", check=2).stderr
+    assert "unknown stage" in singer(toy, "run", "nope", check=2).stderr
+    proc = singer(toy, "run", "square", "square.fail=error", check=1)
+    assert re.search(r"^square  failed  \d+\.\d\ds$", proc.stdout, re.M)
+    assert "square was told to fail" in proc.stderr
+    singer(toy, "run", "square", "square.fail=bad_input", check=2)
+    singer(toy, "show", "nope", check=2)
+    singer(toy, "frobnicate", check=2)
+
+
+def test_render_without_its_module_exits_2(toy, singer):
+    if importlib.util.find_spec("singer.sim.render_cli") is not None:
+        import pytest
+
+        pytest.skip("singer.sim.render_cli exists; its own tests cover it")
+    proc = singer(toy, "render", check=2)
+    assert "render_cli" in proc.stderr
+
+
+def test_importing_the_cli_imports_no_heavy_library():
+    code = (
+        "import sys, singer.cli, singer.pipeline.engine, singer.pipeline.targets, singer.pipeline.lineage\n"
+        "heavy = [m for m in ('torch', 'numpy', 'ray', 'pyarrow', 'hydra', 'omegaconf', 'numba', 'mcap') if m in sys.modules]\n"
+        "print(heavy)\n"
+    )
+    proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
+    assert proc.stdout.strip() == "[]"
