@@ -1,0 +1,1 @@
+"""Learning: Parquet streams, behavioral cloning, DAgger helpers and offline IQL."""

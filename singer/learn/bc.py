@@ -1,0 +1,264 @@
+"""Behavioral cloning of SV-Net: the history net on mass / thrust factors, then the command.
+
+Streams are given as factories `f(epoch) -> iterable of batches` (epoch is 1-based), so
+each epoch gets its own deterministic shuffle (see `singer.learn.data.ParquetSampleStream`).
+
+Determinism: training seeds torch's global RNG from `seed` (dropout masks) and runs with
+`torch.use_deterministic_algorithms(True, warn_only=True)`; on the CPU that makes a run
+repeatable for a given seed *and thread count*: fixing `torch.set_num_threads` is the
+caller's job, because float reductions split differently over threads.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import math
+import resource
+import sys
+from collections.abc import Callable, Iterable
+
+import torch
+from torch import nn
+
+from singer.policy.svnet import SVNet
+
+StreamFactory = Callable[[int], Iterable[dict[str, torch.Tensor]]]
+Progress = Callable[[dict], None] | None
+
+
+class TrainingDivergedError(ValueError):
+    """A loss became NaN or inf; the CLI maps it to exit code 2 (bad input / settings)."""
+
+    exit_code = 2
+
+
+def peak_rss_mb() -> float:
+    """Peak resident memory of this process so far, MiB."""
+    peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
+    return peak / (1024.0 * 1024.0) if sys.platform == "darwin" else peak / 1024.0
+
+
+@contextlib.contextmanager
+def deterministic(seed: int):
+    """Seed torch and turn on deterministic kernels for the duration; restores the flag after."""
+    previous = torch.are_deterministic_algorithms_enabled()
+    previous_warn = torch.is_deterministic_algorithms_warn_only_enabled()
+    torch.manual_seed(int(seed))
+    torch.use_deterministic_algorithms(True, warn_only=True)
+    try:
+        yield
+    finally:
+        torch.use_deterministic_algorithms(previous, warn_only=previous_warn)
+
+
+def _to(batch: dict[str, torch.Tensor], device: torch.device) -> dict[str, torch.Tensor]:
+    return {k: v.to(device, non_blocking=True) for k, v in batch.items()}
+
+
+def state_dict_copy(module: nn.Module) -> dict[str, torch.Tensor]:
+    return {k: v.detach().to("cpu").clone() for k, v in module.state_dict().items()}
+
+
+def _check_finite(loss: torch.Tensor, phase: str, epoch: int, where: str) -> None:
+    value = float(loss.detach())
+    if not math.isfinite(value):
+        raise TrainingDivergedError(f"{phase} training diverged: {where} loss is {value} at epoch {epoch} "
+                                    "(lower the learning rate or check the data for NaN/inf)")
+
+
+class FrozenVisionCache:
+    """Vision features of a frozen encoder, by sample_id, computed once per sample.
+
+    Valid only while the vision part stays frozen and sample ids are unique across the data
+    (DAgger's aggregated rows must get new ids). 128 floats a sample: ~80 MB for 158K."""
+
+    def __init__(self, model: SVNet) -> None:
+        if not model.is_frozen("vision"):
+            raise ValueError("FrozenVisionCache needs the vision part frozen")
+        self.model = model
+        self._features: dict[int, torch.Tensor] = {}
+
+    def __len__(self) -> int:
+        return len(self._features)
+
+    def features(self, batch: dict[str, torch.Tensor]) -> torch.Tensor:
+        ids = batch["sample_id"].tolist()
+        missing = [i for i, s in enumerate(ids) if s not in self._features]
+        if missing:
+            if "image" not in batch:
+                raise ValueError("batches need images (stream load_images=True) for samples not yet cached")
+            sel = torch.tensor(missing, device=batch["image"].device)
+            with torch.no_grad():
+                feats = self.model.vision(batch["image"][sel], batch["vision_state"][sel])
+            for j, i in enumerate(missing):
+                self._features[ids[i]] = feats[j].clone()
+        return torch.stack([self._features[s] for s in ids])
+
+
+def _command_output(model: SVNet, batch: dict[str, torch.Tensor], cache: FrozenVisionCache | None = None) -> torch.Tensor:
+    if cache is not None:
+        return model(None, batch["vision_state"], batch["command_state"], batch["history"], batch.get("centroid"),
+                     vision_features=cache.features(batch))
+    if "image" not in batch:
+        raise ValueError("command training needs batches with images (stream load_images=True)")
+    return model(batch["image"], batch["vision_state"], batch["command_state"], batch["history"], batch.get("centroid"))
+
+
+def _device_of(model: nn.Module) -> torch.device:
+    return next(model.parameters()).device
+
+
+def evaluate_command_loss(model: SVNet, stream: Iterable[dict[str, torch.Tensor]], cache: FrozenVisionCache | None = None) -> float:
+    """Mean squared error (per element) of the commands against the expert's, eval mode,
+    on the model's device."""
+    was_training = model.training
+    model.eval()
+    device = _device_of(model)
+    total, count = 0.0, 0
+    with torch.no_grad():
+        for batch in stream:
+            batch = _to(batch, device)
+            out = _command_output(model, batch, cache)
+            total += float(nn.functional.mse_loss(out, batch["target"], reduction="sum"))
+            count += batch["target"].numel()
+    model.train(was_training)
+    if count == 0:
+        raise ValueError("validation stream yielded no rows (empty validation split?)")
+    return total / count
+
+
+def evaluate_history_loss(model: SVNet, stream: Iterable[dict[str, torch.Tensor]]) -> float:
+    """Mean squared error (per element) of the predicted mass / thrust factors."""
+    was_training = model.training
+    model.eval()
+    device = _device_of(model)
+    total, count = 0.0, 0
+    with torch.no_grad():
+        for batch in stream:
+            batch = _to(batch, device)
+            pred = model.history.predict_factors(batch["history"])
+            total += float(nn.functional.mse_loss(pred, batch["mass_thrust"], reduction="sum"))
+            count += batch["mass_thrust"].numel()
+    model.train(was_training)
+    if count == 0:
+        raise ValueError("validation stream yielded no rows (empty validation split?)")
+    return total / count
+
+
+def train_history_net(
+    model: SVNet,
+    train_stream_factory: StreamFactory,
+    val_stream_factory: StreamFactory,
+    epochs: int,
+    lr: float = 1e-3,
+    progress: Progress = None,
+    *,
+    seed: int = 0,
+    device: str | torch.device = "cpu",
+) -> list[dict]:
+    """The "parameter" step: fit history -> (mass factor, thrust factor) by MSE with Adam,
+    keep the best-validation epoch, then freeze the history net. Returns the curve rows
+    {phase: "history", epoch, train_loss, val_loss}. Batches need no images."""
+    if epochs < 1:
+        raise ValueError(f"epochs must be >= 1, got {epochs}")
+    if model.is_frozen("history"):
+        model.unfreeze("history")
+    curves: list[dict] = []
+    with deterministic(seed):
+        opt = torch.optim.Adam(model.history.parameters(), lr=lr)
+        best_val, best_state = math.inf, state_dict_copy(model.history)
+        for epoch in range(1, epochs + 1):
+            model.history.train()
+            total, count = 0.0, 0
+            for batch in train_stream_factory(epoch):
+                batch = _to(batch, device)
+                pred = model.history.predict_factors(batch["history"])
+                loss = nn.functional.mse_loss(pred, batch["mass_thrust"])
+                _check_finite(loss, "history", epoch, "training")
+                opt.zero_grad(set_to_none=True)
+                loss.backward()
+                opt.step()
+                n = batch["mass_thrust"].shape[0]
+                total += loss.item() * n
+                count += n
+            if count == 0:
+                raise ValueError("training stream yielded no batches (empty training split?)")
+            val = evaluate_history_loss(model, val_stream_factory(epoch))
+            _check_finite(torch.tensor(val), "history", epoch, "validation")
+            row = {"phase": "history", "epoch": epoch, "train_loss": total / count, "val_loss": val}
+            curves.append(row)
+            if progress is not None:
+                progress(dict(row))
+            if val < best_val:
+                best_val, best_state = val, state_dict_copy(model.history)
+        model.history.load_state_dict(best_state)
+    model.freeze_history()
+    return curves
+
+
+def train_command(
+    model: SVNet,
+    train_stream_factory: StreamFactory,
+    val_stream_factory: StreamFactory,
+    *,
+    epochs: int,
+    lr: float = 1e-4,
+    freeze_vision: bool = False,
+    progress: Progress = None,
+    seed: int = 0,
+    phase: str = "command",
+    cache_frozen_vision: bool = True,
+    device: str | torch.device = "cpu",
+) -> tuple[dict[str, torch.Tensor], list[dict]]:
+    """MSE to the expert command with Adam over the vision and command parts (the history net
+    is never updated here: it is frozen first). With freeze_vision the vision encoder is
+    frozen too (and stays frozen, as DAgger wants). The best-validation epoch's weights are
+    loaded into `model` and returned as a state dict, with the curve rows
+    {phase, epoch, train_loss, val_loss}.
+
+    With the vision part frozen and cache_frozen_vision, its features are computed once per
+    sample_id for the whole call (see FrozenVisionCache): a DAgger retrain of 10 epochs then
+    costs about one vision pass. Sample ids must be unique across the streams' rows.
+    The model is moved to `device`; the returned state dict is on the CPU."""
+    if epochs < 1:
+        raise ValueError(f"epochs must be >= 1, got {epochs}")
+    device = torch.device(device)
+    model.to(device)
+    model.freeze_history()
+    if freeze_vision:
+        model.freeze_vision()
+    cache = FrozenVisionCache(model) if cache_frozen_vision and model.is_frozen("vision") else None
+    params = [p for name, p in model.named_parameters() if p.requires_grad and not name.startswith("history.")]
+    if not params:
+        raise ValueError("nothing to train: every part of the model is frozen")
+    curves: list[dict] = []
+    with deterministic(seed):
+        opt = torch.optim.Adam(params, lr=lr)
+        best_val, best_state = math.inf, state_dict_copy(model)
+        for epoch in range(1, epochs + 1):
+            model.train()
+            total, count = 0.0, 0
+            for batch in train_stream_factory(epoch):
+                batch = _to(batch, device)
+                out = _command_output(model, batch, cache)
+                loss = nn.functional.mse_loss(out, batch["target"])
+                _check_finite(loss, phase, epoch, "training")
+                opt.zero_grad(set_to_none=True)
+                loss.backward()
+                opt.step()
+                n = batch["target"].shape[0]
+                total += loss.item() * n
+                count += n
+            if count == 0:
+                raise ValueError("training stream yielded no batches (empty training split?)")
+            val = evaluate_command_loss(model, val_stream_factory(epoch), cache)
+            _check_finite(torch.tensor(val), phase, epoch, "validation")
+            row = {"phase": phase, "epoch": epoch, "train_loss": total / count, "val_loss": val}
+            curves.append(row)
+            if progress is not None:
+                progress(dict(row))
+            if val < best_val:
+                best_val, best_state = val, state_dict_copy(model)
+        model.load_state_dict(best_state)
+    model.eval()
+    return best_state, curves

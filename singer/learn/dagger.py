@@ -1,0 +1,101 @@
+"""DAgger helpers: best-round rollback, the optional beta schedule, the per-round retrain.
+
+The rollout / relabel / aggregate loop itself lives in the dagger stage; these are the
+pure pieces it calls. Round 0 is the BC policy before any aggregation, so the rollback can
+return it when no DAgger round beats it.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import torch
+
+from singer.learn.bc import Progress, StreamFactory, train_command
+from singer.policy.svnet import SVNet
+
+BETA_SCHEDULES = ("off", "constant", "exponential", "linear")
+RETRAIN_EPOCHS = 10
+RETRAIN_LR = 2e-5
+
+
+def choose_best_round(rounds: list[dict]) -> int:
+    """The `round` number to keep: highest val_success, ties -> lower val_collision, then
+    the earlier round. Each dict needs `round`, `val_success`, `val_collision`; round 0
+    (the BC policy) must be among them."""
+    if not rounds:
+        raise ValueError("choose_best_round needs at least one round (round 0 = the BC policy)")
+    keyed = []
+    for r in rounds:
+        missing = {"round", "val_success", "val_collision"} - set(r)
+        if missing:
+            raise ValueError(f"round entry {r!r} lacks {sorted(missing)}")
+        success, collision = float(r["val_success"]), float(r["val_collision"])
+        if not (math.isfinite(success) and math.isfinite(collision)):
+            raise ValueError(f"round {r['round']}: val_success / val_collision must be finite, got {success}, {collision}")
+        keyed.append((-success, collision, int(r["round"])))
+    numbers = [k[2] for k in keyed]
+    if len(set(numbers)) != len(numbers):
+        raise ValueError(f"duplicate round numbers in {sorted(numbers)}")
+    if 0 not in numbers:
+        raise ValueError("rounds must include round 0 (the BC policy before aggregation) so rollback can return it")
+    return min(keyed)[2]
+
+
+def beta_schedule(kind: str = "off", round: int = 1, *, beta0: float = 1.0, decay: float = 0.5, num_rounds: int | None = None) -> float:
+    """Probability that the expert (not the policy) executes a step in DAgger round `round` (>= 1).
+
+    off: 0 (the paper: the policy always flies); constant: beta0; exponential: beta0 *
+    decay ** (round - 1) (Ross et al.'s beta_i = p ** (i - 1)); linear: beta0 falling to 0
+    over num_rounds.
+    """
+    if kind not in BETA_SCHEDULES:
+        raise ValueError(f"unknown beta schedule {kind!r}; choose one of {BETA_SCHEDULES}")
+    if round < 1:
+        raise ValueError(f"DAgger rounds with rollouts start at 1, got round {round}")
+    if not 0.0 <= beta0 <= 1.0:
+        raise ValueError(f"beta0 must be in [0, 1], got {beta0}")
+    if kind == "off":
+        return 0.0
+    if kind == "constant":
+        return float(beta0)
+    if kind == "exponential":
+        if not 0.0 <= decay <= 1.0:
+            raise ValueError(f"decay must be in [0, 1], got {decay}")
+        return float(beta0 * decay ** (round - 1))
+    if num_rounds is None or num_rounds < 1:
+        raise ValueError("the linear beta schedule needs num_rounds >= 1")
+    return float(beta0 * max(0.0, 1.0 - (round - 1) / num_rounds))
+
+
+def expert_executes(beta: float, seed: int, round: int, episode: int, step: int) -> bool:
+    """A deterministic coin with P(True) = beta, from (seed, round, episode, step) only, so the
+    mixture does not depend on worker order."""
+    if beta <= 0.0:
+        return False
+    if beta >= 1.0:
+        return True
+    return bool(np.random.default_rng([int(seed), int(round), int(episode), int(step)]).random() < beta)
+
+
+def retrain_command_head(
+    model: SVNet,
+    train_stream_factory: StreamFactory,
+    val_stream_factory: StreamFactory,
+    *,
+    epochs: int = RETRAIN_EPOCHS,
+    lr: float = RETRAIN_LR,
+    progress: Progress = None,
+    seed: int = 0,
+    cache_frozen_vision: bool = True,
+    device: str | torch.device = "cpu",
+) -> tuple[dict[str, torch.Tensor], list[dict]]:
+    """One DAgger round's retrain on the aggregated data: vision encoder and history net
+    frozen, only the command head learns (paper: 10 epochs, lr 2e-5). Curve rows carry
+    phase "dagger". With the vision features cached (default), every sample's image is
+    needed only the first time it is seen, i.e. in epoch 1: the stream factories may pass
+    load_images=(epoch == 1) to skip decoding images afterwards."""
+    return train_command(model, train_stream_factory, val_stream_factory, epochs=epochs, lr=lr,
+                         freeze_vision=True, progress=progress, seed=seed, phase="dagger",
+                         cache_frozen_vision=cache_frozen_vision, device=device)

@@ -1,0 +1,73 @@
+import numpy as np
+import pytest
+import torch
+
+from singer.learn.bc import FrozenVisionCache, evaluate_command_loss
+from singer.learn.dagger import beta_schedule, choose_best_round, expert_executes, retrain_command_head
+from singer.learn.data import ParquetSampleStream, read_branch_ids, split_branches
+from singer.learn.synthetic import write_synthetic_dataset
+from singer.policy.svnet import SVNet, SVNetConfig
+
+SIZE = (24, 18)
+
+
+@pytest.fixture(autouse=True)
+def one_thread():
+    # Results are reproducible per thread count; one thread also avoids spin-waits under load.
+    previous = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(previous)
+
+
+def _round(r, success, collision):
+    return {"round": r, "val_success": success, "val_collision": collision}
+
+
+def test_rollback_picks_best_success_then_fewer_collisions_then_earlier():
+    series = [_round(0, 0.40, 0.30), _round(1, 0.55, 0.20), _round(2, 0.70, 0.25), _round(3, 0.70, 0.10),
+              _round(4, 0.70, 0.10), _round(5, 0.50, 0.05)]
+    assert choose_best_round(series) == 3
+    assert choose_best_round(list(reversed(series))) == 3  # order of the list does not matter
+    assert choose_best_round([_round(0, 0.8, 0.1), _round(1, 0.6, 0.0), _round(2, 0.8, 0.2)]) == 0  # BC kept
+    with pytest.raises(ValueError, match="round 0"):
+        choose_best_round([_round(1, 0.5, 0.1)])
+    with pytest.raises(ValueError, match="finite"):
+        choose_best_round([_round(0, float("nan"), 0.1)])
+
+
+def test_beta_schedule():
+    assert beta_schedule() == 0.0 and beta_schedule("off", 5) == 0.0
+    assert beta_schedule("exponential", 1) == 1.0 and beta_schedule("exponential", 3, decay=0.5) == 0.25
+    assert beta_schedule("linear", 1, num_rounds=4) == 1.0 and beta_schedule("linear", 5, num_rounds=4) == 0.0
+    assert beta_schedule("constant", 7, beta0=0.3) == 0.3
+    with pytest.raises(ValueError, match="schedule"):
+        beta_schedule("cosine", 1)
+    coins = [expert_executes(0.3, 0, 1, e, s) for e in range(20) for s in range(50)]
+    assert coins == [expert_executes(0.3, 0, 1, e, s) for e in range(20) for s in range(50)]
+    assert 0.2 < np.mean(coins) < 0.4 and not any(expert_executes(0.0, 0, 1, 0, s) for s in range(50))
+
+
+def test_retrain_freezes_vision_and_history_byte_identical(tmp_path):
+    sp, hp = write_synthetic_dataset(tmp_path, n_branches=6, steps_per_branch=12, image_size=SIZE, row_group_size=32)
+    train, val = split_branches(read_branch_ids([sp]), 0.34, seed=0)
+
+    def factory(ids, shuffle):
+        return lambda epoch: ParquetSampleStream([sp], [hp], image_size=SIZE, batch_size=16, shuffle=shuffle, seed=0,
+                                                 epoch=epoch, filter_branch_ids=ids, load_images=epoch == 1)
+    torch.manual_seed(0)
+    model = SVNet(SVNetConfig(image_size=SIZE))
+    before = {k: v.clone() for k, v in model.state_dict().items()}
+    _, curves = retrain_command_head(model, factory(train, True), factory(val, False), epochs=3, lr=1e-3)
+    assert [c["phase"] for c in curves] == ["dagger"] * 3
+    after = model.state_dict()
+    for k in before:
+        if k.startswith(("vision.", "history.")):
+            assert before[k].numpy().tobytes() == after[k].numpy().tobytes(), k
+    assert any(not torch.equal(before[k], after[k]) for k in before if k.startswith("command."))
+    assert model.is_frozen("vision") and model.is_frozen("history")
+    # the feature cache changes nothing but the cost
+    cache = FrozenVisionCache(model)
+    with_cache = evaluate_command_loss(model, factory(val, False)(1), cache)
+    assert len(cache) == 12 * len(val)
+    assert with_cache == pytest.approx(evaluate_command_loss(model, factory(val, False)(1)), rel=1e-6)
