@@ -58,7 +58,7 @@ LABEL_NAMES = [
     "green spray bottle", "red clock", "cardboard box",
     "ladder", "shelf", "table", "pillar",
 ]
-TARGET_RADII = {"green clock": 2.0, "leafblower": 1.6, "boxes": 1.8}  # r1, m
+TARGET_RADII = {"green clock": 1.6, "leafblower": 1.6, "boxes": 1.8}  # r1, m: goals must lie inside the 2 m success radius
 TARGET_CLEARANCE = 0.45  # r2, m
 STAND_HEIGHT = 0.6       # m, top of the bench under the leafblower
 

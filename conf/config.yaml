@@ -1,0 +1,97 @@
+# singer's configuration. Groups: profile (scale), executor (where ctx.map runs),
+# scene (room | ply), perception (heatmap backend). Profiles come last so they win.
+defaults:
+  - _self_
+  - executor: local
+  - scene: room
+  - perception: learned
+  - profile: small
+
+seed: 0
+
+collision:
+  voxel_m: 0.05
+  opacity_min: 0.3
+  outlier_neighbors: 50
+  outlier_sigma: 2.0
+
+sim:
+  collision_radius_m: 0.15
+  success_distance_m: 2.0
+  sensor_noise_std: 0.0      # std of position/velocity noise on the state the policy sees
+  model_noise_std: 0.0       # std of acceleration noise in the plant
+  max_time_s: 24.0           # episode time limit
+
+camera:
+  width: 64                  # policy input resolution; renders for the policy use it
+  height: 36
+  mcap_width: 160            # frames logged to MCAP for Foxglove
+  mcap_height: 90
+
+expert:
+  nbranches: 110             # per target
+  altitude_band_m: [1.0, 1.4]  # the camera sees +-21 deg vertically: low objects drop out of view higher up
+  clearance_m: 0.45
+  merge_distance_m: 0.25
+  edge_resolution_m: 0.1
+  rrt_iterations: 4000
+  min_reference_clearance_m: 0.3
+  speed_mps: 1.0
+  hover_s: 2.0
+  unseen_per_object: 11
+  mcap_every: 5              # log every 5th control step's frame to expert.mcap
+  batch: 8                   # branches per cached sub-step
+  mpc:
+    horizon: 40
+    solver: sqpmethod
+
+augment:
+  reps: 4
+  pos_m: 0.4
+  vel_mps: 0.4
+  quat: 0.2
+  mass_frac: 0.3
+  thrust_frac: 0.3
+  batch: 8                   # rollouts per cached sub-step
+
+policy:
+  image_kind: heatmap        # heatmap (turbo, as SINGER) | rgb
+  centroid: true
+
+bc:
+  epochs: 150
+  history_epochs: 20
+  lr: 1.0e-4
+  batch_size: 64
+  val_fraction: 0.15
+
+dagger:
+  rounds: 12
+  epochs: 10
+  lr: 2.0e-5
+  rollouts_per_round: 30
+  val_rollouts: 15
+  beta: 0.0                  # probability that the expert executes; 0 = pure policy (the paper)
+
+failures:
+  max_hard: 17               # hard branches kept (the paper's 17)
+
+iql:
+  mode: full                 # full = the whole command head; head = its output layer only
+  steps_full: 100000
+  steps_head: 10000
+  expectile: 0.9
+  temperature: 0.1
+  gamma: 0.99
+  tau: 0.005
+  batch_size: 256
+  lr: 3.0e-4
+
+evaluate:
+  seen_per_object: 50
+  unseen_per_object: 11
+  mcap_episodes: 6
+  oracle_backend: similarity
+
+report:
+  examples: 4

@@ -1,0 +1,2 @@
+kind: local
+workers: null          # null = the number of CPUs

@@ -1,0 +1,7 @@
+defaults:
+  - learned
+  - _self_
+backend: clipseg
+eval_backend: clipseg
+clipseg:
+  path: ???

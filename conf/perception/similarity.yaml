@@ -1,0 +1,5 @@
+defaults:
+  - learned
+  - _self_
+backend: similarity
+eval_backend: similarity

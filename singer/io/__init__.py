@@ -1,0 +1,1 @@
+"""File formats shared by stages: Foxglove-ready MCAP flight logs."""

@@ -1,0 +1,1 @@
+"""The simulator: Gaussian-splat scenes, the CPU splat renderer, quadrotor dynamics, collisions."""

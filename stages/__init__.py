@@ -1,0 +1,1 @@
+"""The glue: one module per pipeline stage, reading inputs, calling the library, writing outputs."""

@@ -1,0 +1,158 @@
+"""augment: `reps` perturbed rollouts per training branch, the MPC relabeling every state.
+
+Each rollout starts from a perturbed branch start with randomized mass and thrust, the MPC
+(nominal model) tracks the branch, and every visited state is rendered at the policy's
+resolution and labeled with the expert's command. A rollout's randomness comes from
+(seed, branch, rep) only, so the samples do not depend on the number of workers.
+"""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+
+from stages.common import (chunks, fixed_list, load_expert, load_field, load_renderer, load_scene, read_table,
+                           rng_for, world_paths, write_table)
+
+
+def references_by_branch(trajectories_path, split: str = "train") -> dict:
+    """branch_id -> (target_id, query, Reference) rebuilt from the expert's trajectories."""
+    from singer.expert.reference import Reference
+
+    table = read_table(trajectories_path)
+    mask = np.asarray(table.column("split").to_pylist()) == split
+    branch = table.column("branch_id").to_numpy()[mask]
+    target = table.column("target_id").to_numpy()[mask]
+    query = np.asarray(table.column("query").to_pylist())[mask]
+    t = table.column("t_s").to_numpy()[mask]
+    rx = fixed_list(table, "ref_state")[mask]
+    ru = fixed_list(table, "ref_input")[mask]
+    out = {}
+    for b in np.unique(branch):
+        m = branch == b
+        out[int(b)] = (int(target[m][0]), str(query[m][0]), Reference(t=t[m], x=rx[m], u=ru[m]))
+    return out
+
+
+def perturbed_start(ref_x0: np.ndarray, rng: np.random.Generator, cfg: dict) -> np.ndarray:
+    """Start-state perturbation of the facts file: +-pos, +-vel, +-per quaternion component."""
+    from singer.sim import frames
+
+    x = np.array(ref_x0, dtype=np.float64)
+    x[frames.POS] += rng.uniform(-cfg["pos_m"], cfg["pos_m"], 3)
+    x[frames.VEL] += rng.uniform(-cfg["vel_mps"], cfg["vel_mps"], 3)
+    q = x[frames.QUAT] + rng.uniform(-cfg["quat"], cfg["quat"], 4)
+    x[frames.QUAT] = frames.quat_normalize(q)
+    return x
+
+
+def augment_rollout(job: dict) -> dict:
+    from singer.expert.reference import Reference
+    from singer.policy.history import history_features
+    from singer.sim.camera import Camera
+    from singer.sim.dynamics import QuadParams
+    from singer.sim.episode import Episode
+
+    paths, cfg = job["paths"], job["cfg"]
+    scene = load_scene(paths["ply"], paths["meta"])
+    field = load_field(paths["field"])
+    renderer = load_renderer(paths["ply"], paths["meta"], job["width"], job["height"])
+    ref = Reference(t=np.asarray(job["ref_t"]), x=np.asarray(job["ref_x"]), u=np.asarray(job["ref_u"]))
+    rng = rng_for(job["seed"], "augment", job["branch_id"], job["rep"])
+    start = perturbed_start(ref.x[0], rng, cfg)
+    mass_factor = 1.0 + rng.uniform(-cfg["mass_frac"], cfg["mass_frac"])
+    thrust_factor = 1.0 + rng.uniform(-cfg["thrust_frac"], cfg["thrust_frac"])
+    expert = load_expert(job["horizon"], job["solver"])
+    expert.reset()
+    # The expert knows the randomized mass and thrust (privileged), as the history net must learn them.
+    plant = QuadParams(mass_factor=mass_factor, thrust_factor=thrust_factor)
+    episode = Episode(scene, scene.targets[job["target_id"]], start, field=field, camera=Camera.scaled(job["width"], job["height"]),
+                      renderer=renderer, params=plant,
+                      max_steps=len(ref), rng=rng, success_distance=job["success_distance"],
+                      collision_radius=job["collision_radius"])
+    times, states, commands, images = [], [], [], []
+    while True:
+        obs = episode.observe()
+        u = expert.command(obs.state, ref, obs.t, params=plant)
+        times.append(obs.t)
+        states.append(obs.state)
+        commands.append(u)
+        images.append(obs.frame.rgb_uint8())
+        info = episode.step(u)
+        if info.done:
+            break
+    times = np.asarray(times)
+    states = np.asarray(states)
+    commands = np.asarray(commands)
+    # Previous command at step k is commands[k-1]: history_features reads it that way.
+    history = np.stack([history_features(times, states, commands, k) for k in range(len(times))])
+    return {"states": states.astype(np.float32), "commands": commands.astype(np.float32),
+            "times": times, "history": history.astype(np.float32), "images": np.stack(images),
+            "mass_factor": mass_factor, "thrust_factor": thrust_factor, "outcome": episode.outcome,
+            "collided": episode.outcome == "collision", "failures": int(expert.failures)}
+
+
+def _augment_batch(ctx, out_dir, batch):
+    results = ctx.map(augment_rollout, batch, desc="augment rollouts")
+    payload, meta = {}, []
+    for i, res in enumerate(results):
+        for key in ("states", "commands", "times", "history", "images"):
+            payload[f"{i}_{key}"] = res[key]
+        meta.append({k: res[k] for k in ("mass_factor", "thrust_factor", "outcome", "collided", "failures")})
+    np.savez(out_dir / "arrays.npz", **payload)
+    (out_dir / "meta.json").write_text(json.dumps(meta, sort_keys=True))
+
+
+def run(ctx):
+    cfg = ctx.cfg.augment.to_dict()
+    mpc = ctx.cfg.expert.mpc
+    sim = ctx.cfg.sim
+    width, height = int(ctx.cfg.camera.width), int(ctx.cfg.camera.height)
+    paths = world_paths(ctx)
+    refs = references_by_branch(ctx.input("expert.trajectories"))
+    jobs = [{"paths": paths, "cfg": cfg, "seed": ctx.seed, "branch_id": b, "rep": r, "target_id": tid,
+             "query": q, "ref_t": ref.t, "ref_x": ref.x, "ref_u": ref.u, "width": width, "height": height,
+             "horizon": int(mpc.horizon), "solver": str(mpc.solver),
+             "success_distance": float(sim.success_distance_m), "collision_radius": float(sim.collision_radius_m)}
+            for b, (tid, q, ref) in sorted(refs.items()) for r in range(int(cfg["reps"]))]
+
+    columns = {k: [] for k in ("sample_id", "branch_id", "rep", "step", "t_s", "query", "target_id",
+                               "mass_factor", "thrust_factor", "rgb")}
+    arrays = {k: [] for k in ("state", "history", "expert_cmd")}
+    outcomes: dict[str, int] = {}
+    failures = 0
+    for bi, batch in enumerate(chunks(jobs, int(cfg["batch"]))):
+        ident = {"batch": bi, "items": [[j["branch_id"], j["rep"]] for j in batch]}
+        step_dir = ctx.substep("rollouts", ident, lambda out, batch=batch: _augment_batch(ctx, out, batch))
+        meta = json.loads((step_dir / "meta.json").read_text())
+        with np.load(step_dir / "arrays.npz", allow_pickle=False) as z:
+            for i, (job, m) in enumerate(zip(batch, meta)):
+                n = len(z[f"{i}_times"])
+                outcomes[m["outcome"]] = outcomes.get(m["outcome"], 0) + 1
+                failures += m["failures"]
+                start = len(columns["sample_id"])
+                columns["sample_id"] += list(range(start, start + n))
+                columns["branch_id"] += [job["branch_id"]] * n
+                columns["rep"] += [job["rep"]] * n
+                columns["step"] += list(range(n))
+                columns["t_s"] += z[f"{i}_times"].tolist()
+                columns["query"] += [job["query"]] * n
+                columns["target_id"] += [job["target_id"]] * n
+                columns["mass_factor"] += [m["mass_factor"]] * n
+                columns["thrust_factor"] += [m["thrust_factor"]] * n
+                columns["rgb"] += [img.tobytes() for img in z[f"{i}_images"]]
+                arrays["state"].append(z[f"{i}_states"])
+                arrays["history"].append(z[f"{i}_history"])
+                arrays["expert_cmd"].append(z[f"{i}_commands"])
+    import pyarrow as pa
+
+    out = dict(columns)
+    out["mass_factor"] = pa.array(out["mass_factor"], pa.float32())
+    out["thrust_factor"] = pa.array(out["thrust_factor"], pa.float32())
+    for name, parts in arrays.items():
+        out[name] = np.concatenate(parts).astype(np.float32)
+    n = write_table(ctx.output("samples"), out)
+    ctx.summary.update(rollouts=len(jobs), samples=n, outcomes=outcomes, mpc_solve_failures=failures,
+                       image_size=[width, height])
+    ctx.log.info("augment: %d rollouts (%s), %d samples at %dx%d", len(jobs), outcomes, n, width, height)

@@ -1,0 +1,72 @@
+"""bc: behavioral cloning of SV-Net; the history net first (mass/thrust), then the command.
+
+Validation is split by branch (no branch in both), the best-validation checkpoint is kept,
+and training streams from the Parquet tables so memory does not grow with the dataset.
+"""
+
+from __future__ import annotations
+
+from stages.common import write_table
+
+
+def streams(samples, heatmaps, *, image_kind, image_size, batch_size, seed, train_ids, val_ids, load_images=True,
+            images_once=False):
+    """Factories epoch -> batches for the train and validation splits.
+
+    images_once: decode images in the first epoch only (the frozen-vision feature cache of
+    DAgger's retraining serves the later epochs by sample id).
+    """
+    from singer.learn.data import ParquetSampleStream
+
+    def make(ids, shuffle):
+        return lambda epoch: ParquetSampleStream(samples, heatmaps, image_kind=image_kind, image_size=image_size,
+                                                 batch_size=batch_size, shuffle=shuffle, seed=seed, epoch=epoch,
+                                                 filter_branch_ids=ids,
+                                                 load_images=load_images and (epoch == 1 or not images_once))
+    return make(train_ids, True), make(val_ids, False)
+
+
+def curve_logger(ctx, phase: str):
+    def log(row):
+        ctx.log.info("%s epoch %d: train %.5f  val %.5f", phase, row["epoch"], row["train_loss"], row["val_loss"])
+    return log
+
+
+def run(ctx):
+    import torch
+
+    from singer.learn.bc import peak_rss_mb, train_command, train_history_net
+    from singer.learn.data import read_branch_ids, split_branches
+    from singer.policy.io import save_policy
+    from singer.policy.svnet import SVNet, SVNetConfig
+
+    torch.set_num_threads(2)
+    cfg = ctx.cfg.bc
+    pol = ctx.cfg.policy
+    image_size = (int(ctx.cfg.camera.width), int(ctx.cfg.camera.height))
+    samples = [ctx.input("augment.samples")]
+    heatmaps = [ctx.input("heatmaps.heatmaps")]
+    branch_ids = read_branch_ids(samples)
+    train_ids, val_ids = split_branches(branch_ids, float(cfg.val_fraction), ctx.seed)
+    torch.manual_seed(ctx.seed)
+    model = SVNet(SVNetConfig(image_size=image_size, image_kind=str(pol.image_kind), centroid=bool(pol.centroid)))
+    common = dict(image_kind=str(pol.image_kind), image_size=image_size, batch_size=int(cfg.batch_size),
+                  seed=ctx.seed, train_ids=train_ids, val_ids=val_ids)
+    h_train, h_val = streams(samples, heatmaps, load_images=False, **common)
+    curves = train_history_net(model, h_train, h_val, int(cfg.history_epochs), progress=curve_logger(ctx, "history"),
+                               seed=ctx.seed)
+    c_train, c_val = streams(samples, heatmaps, **common)
+    _, command_curves = train_command(model, c_train, c_val, epochs=int(cfg.epochs), lr=float(cfg.lr),
+                                      progress=curve_logger(ctx, "command"), seed=ctx.seed)
+    curves += command_curves
+    variant = ctx.variant or ""
+    save_policy(model, ctx.output("weights"), ctx.output("config"),
+                {"stage": "bc", "variant": variant, "train_branches": len(train_ids), "val_branches": len(val_ids)})
+    write_table(ctx.output("curves"), {
+        "variant": [variant] * len(curves), "phase": [r["phase"] for r in curves],
+        "epoch": [int(r["epoch"]) for r in curves], "train_loss": [float(r["train_loss"]) for r in curves],
+        "val_loss": [float(r["val_loss"]) for r in curves]})
+    command = [r for r in curves if r["phase"] == "command"]
+    ctx.summary.update(first_val_loss=command[0]["val_loss"], best_val_loss=min(r["val_loss"] for r in command),
+                       epochs=len(command), train_branches=len(train_ids), val_branches=len(val_ids),
+                       peak_rss_mb=peak_rss_mb())

@@ -1,0 +1,160 @@
+"""dagger: rounds of policy rollouts, expert relabeling, aggregation and head retraining.
+
+Round 0 is the BC policy. Each round r >= 1 is a cached sub-step: roll the round r-1 policy
+out from perturbed training-branch starts, label every visited state with the MPC expert,
+render and compute heatmaps through the same perception code path, aggregate with all
+earlier data, retrain the command head (vision and history frozen), and measure success and
+collision on fixed held-out validation rollouts. The output is the best round (rollback).
+"""
+
+from __future__ import annotations
+
+import json
+import shutil
+
+import numpy as np
+
+from stages.augment import references_by_branch
+from stages.bc import streams
+from stages.common import perception_paths, world_paths, write_table
+from stages.rollouts import job_base, policy_episode
+
+
+def rollout_jobs(base: dict, refs: dict, count: int, tag: str, seed: int, round_index: int, label: bool) -> list[dict]:
+    """`count` rollouts cycling over the branches; identity (seed, tag, round, i) drives each."""
+    branches = sorted(refs)
+    jobs = []
+    for i in range(count):
+        b = branches[i % len(branches)]
+        tid, query, ref = refs[b]
+        jobs.append({**base, "branch_id": b, "target_id": tid, "query": query, "ref_t": ref.t, "ref_x": ref.x,
+                     "ref_u": ref.u, "identity": [seed, tag, round_index, i], "label": label, "keep_images": label,
+                     "beta_identity": [seed, round_index, i]})
+    return jobs
+
+
+def outcome_rates(results: list[dict]) -> tuple[float, float]:
+    n = max(1, len(results))
+    return (sum(r["outcome"] == "success" for r in results) / n, sum(r["outcome"] == "collision" for r in results) / n)
+
+
+def write_round_data(out_dir, results: list[dict], jobs: list[dict], first_id: int) -> int:
+    """The round's relabeled states as samples + heatmaps tables (the augment/heatmaps schema)."""
+    import pyarrow as pa
+
+    s = {k: [] for k in ("sample_id", "branch_id", "rep", "step", "t_s", "query", "target_id", "mass_factor",
+                         "thrust_factor", "rgb")}
+    h = {k: [] for k in ("sample_id", "heatmap", "heatmap_turbo", "bearing", "elevation", "size", "confidence")}
+    arrays = {"state": [], "history": [], "expert_cmd": []}
+    next_id = first_id
+    for job, res in zip(jobs, results):
+        n = len(res["times"])
+        ids = list(range(next_id, next_id + n))
+        next_id += n
+        s["sample_id"] += ids
+        s["branch_id"] += [job["branch_id"]] * n
+        s["rep"] += [-1 - job["identity"][3]] * n   # negative reps mark DAgger rollouts
+        s["step"] += list(range(n))
+        s["t_s"] += res["times"].tolist()
+        s["query"] += [job["query"]] * n
+        s["target_id"] += [job["target_id"]] * n
+        s["mass_factor"] += [float(res["mass_factor"])] * n
+        s["thrust_factor"] += [float(res["thrust_factor"])] * n
+        s["rgb"] += [img.tobytes() for img in res["rgb"]]
+        arrays["state"].append(res["states"])
+        arrays["history"].append(res["history"])
+        arrays["expert_cmd"].append(res["expert_cmds"])
+        h["sample_id"] += ids
+        h["heatmap"] += [m.tobytes() for m in res["heatmap"]]
+        h["heatmap_turbo"] += [m.tobytes() for m in res["heatmap_turbo"]]
+        for j, name in enumerate(("bearing", "elevation", "size", "confidence")):
+            h[name] += res["centroid"][:, j].tolist()
+    for name in ("mass_factor", "thrust_factor"):
+        s[name] = pa.array(s[name], pa.float32())
+    for name in ("bearing", "elevation", "size", "confidence"):
+        h[name] = pa.array(h[name], pa.float32())
+    for name, parts in arrays.items():
+        s[name] = np.concatenate(parts).astype(np.float32)
+    write_table(out_dir / "samples.parquet", s)
+    write_table(out_dir / "heatmaps.parquet", h)
+    return next_id - first_id
+
+
+def run(ctx):
+    import torch
+
+    from singer.learn.dagger import choose_best_round, retrain_command_head
+    from singer.learn.data import read_branch_ids, split_branches
+    from singer.policy.io import load_policy, save_policy
+
+    torch.set_num_threads(2)
+    cfg = ctx.cfg.dagger
+    image_size = (int(ctx.cfg.camera.width), int(ctx.cfg.camera.height))
+    paths = world_paths(ctx)
+    perception = perception_paths(ctx, str(ctx.cfg.perception.eval_backend))
+    refs = references_by_branch(ctx.input("expert.trajectories"))
+    base_samples = [ctx.input("augment.samples")]
+    base_heatmaps = [ctx.input("heatmaps.heatmaps")]
+    policy = {"weights": str(ctx.input(f"bc@{ctx.variant}.weights")), "config": str(ctx.input(f"bc@{ctx.variant}.config"))}
+
+    def validate(policy_paths, round_index):
+        base = job_base(ctx, paths, perception, image_size, policy_paths)
+        jobs = rollout_jobs(base, refs, int(cfg.val_rollouts), "dagger-val", ctx.seed, 0, label=False)
+        return outcome_rates(ctx.map(policy_episode, jobs, desc=f"round {round_index} validation"))
+
+    val0 = ctx.substep("validate-bc", {"round": 0},
+                       lambda out: (out / "val.json").write_text(json.dumps(validate(policy, 0))))
+    success0, collision0 = json.loads((val0 / "val.json").read_text())
+    import pyarrow.parquet as pq
+
+    base_rows = pq.ParquetFile(base_samples[0]).metadata.num_rows
+    rounds = [{"round": 0, "samples": base_rows, "val_success": success0, "val_collision": collision0,
+               "train_loss": float("nan"), "val_loss": float("nan"), "weights": policy}]
+    data_dirs = []
+    for r in range(1, int(cfg.rounds) + 1):
+        prev = rounds[-1]
+
+        def compute(out, r=r, prev=prev, data_dirs=tuple(data_dirs)):
+            base = job_base(ctx, paths, perception, image_size, prev["weights"])
+            base["beta"] = float(cfg.beta)
+            jobs = rollout_jobs(base, refs, int(cfg.rollouts_per_round), "dagger", ctx.seed, r, label=True)
+            results = ctx.map(policy_episode, jobs, desc=f"round {r} rollouts")
+            first_id = prev["samples"] + 10**9 * r  # ids stay unique across rounds
+            added = write_round_data(out, results, jobs, first_id)
+            samples = base_samples + [d / "samples.parquet" for d in data_dirs] + [out / "samples.parquet"]
+            heatmaps = base_heatmaps + [d / "heatmaps.parquet" for d in data_dirs] + [out / "heatmaps.parquet"]
+            model = load_policy(prev["weights"]["weights"], prev["weights"]["config"])
+            train_ids, val_ids = split_branches(read_branch_ids(base_samples), 0.15, ctx.seed)
+            train, val = streams(samples, heatmaps, image_kind=model.config.image_kind, image_size=image_size,
+                                 batch_size=64, seed=ctx.seed + r, train_ids=train_ids, val_ids=val_ids,
+                                 images_once=True)
+            _, curves = retrain_command_head(model, train, val, epochs=int(cfg.epochs), lr=float(cfg.lr), seed=ctx.seed + r)
+            save_policy(model, out / "policy.safetensors", out / "policy.json",
+                        {"stage": "dagger", "variant": ctx.variant or "", "round": r})
+            success, collision = validate({"weights": str(out / "policy.safetensors"), "config": str(out / "policy.json")}, r)
+            (out / "round.json").write_text(json.dumps({
+                "round": r, "samples": prev["samples"] + added, "val_success": success, "val_collision": collision,
+                "train_loss": curves[-1]["train_loss"], "val_loss": min(c["val_loss"] for c in curves),
+                "rollout_success": sum(x["outcome"] == "success" for x in results) / max(1, len(results))},
+                sort_keys=True))
+
+        step_dir = ctx.substep("round", {"round": r}, compute)
+        row = json.loads((step_dir / "round.json").read_text())
+        row["weights"] = {"weights": str(step_dir / "policy.safetensors"), "config": str(step_dir / "policy.json")}
+        rounds.append(row)
+        data_dirs.append(step_dir)
+        ctx.log.info("round %d: %d samples, validation success %.2f collision %.2f", r, row["samples"],
+                     row["val_success"], row["val_collision"])
+
+    best = choose_best_round(rounds)
+    chosen = rounds[best]["weights"]
+    shutil.copyfile(chosen["weights"], ctx.output("weights"))
+    shutil.copyfile(chosen["config"], ctx.output("config"))
+    write_table(ctx.output("rounds"), {
+        "variant": [ctx.variant or ""] * len(rounds), "round": [int(x["round"]) for x in rounds],
+        "samples": [int(x["samples"]) for x in rounds], "val_success": [float(x["val_success"]) for x in rounds],
+        "val_collision": [float(x["val_collision"]) for x in rounds],
+        "train_loss": [float(x["train_loss"]) for x in rounds], "val_loss": [float(x["val_loss"]) for x in rounds],
+        "chosen": [i == best for i in range(len(rounds))]})
+    ctx.summary.update(chosen_round=best, best_val_success=rounds[best]["val_success"],
+                       bc_val_success=rounds[0]["val_success"], final_samples=rounds[-1]["samples"])

@@ -1,0 +1,134 @@
+"""evaluate: the paper's protocol for every policy variant, plus the oracle-heatmap check.
+
+Regimes: `seen` (rollouts from training branches, `seen_per_object` per object), `unseen`
+(the expert stage's new launches), `hard` (the failure stage's hard branches, same starts).
+The best Table-1 policy is flown again with the privileged `similarity` heatmaps: the gap
+to its learned-heatmap score is the share of failure that perception causes.
+"""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+
+from stages.augment import references_by_branch
+from stages.common import perception_paths, world_paths, write_table
+from stages.rollouts import job_base, policy_episode
+
+TABLE1 = ["bc@plain", "dagger@plain", "bc@centroid", "dagger@centroid"]
+IQL = ["iql@full", "iql@head"]
+
+
+def episode_jobs(base: dict, refs: dict, seen_per_object: int, launches: dict, hard: list, seed: int,
+                 regimes=("seen", "unseen", "hard")) -> list[dict]:
+    jobs = []
+    if "seen" in regimes:
+        by_target: dict[int, list[int]] = {}
+        for b, (tid, _, _) in sorted(refs["train"].items()):
+            by_target.setdefault(tid, []).append(b)
+        for tid, branches in sorted(by_target.items()):
+            for k in range(seen_per_object):
+                b = branches[k % len(branches)]
+                jobs.append(_job(base, refs["train"][b], b, "seen", [seed, "eval-seen", b, k], k))
+    if "unseen" in regimes:
+        for b in sorted(launches):
+            jobs.append({**_job(base, refs["unseen"][b], b, "unseen", [seed, "eval-unseen", b], 0), "perturb": False})
+    if "hard" in regimes:
+        for k, h in enumerate(hard):
+            b = int(h["branch_id"])
+            jobs.append(_job(base, refs["train"][b], b, "hard", list(h["identity"]), k))
+    return jobs
+
+
+def _job(base, ref_entry, branch_id, regime, identity, k):
+    tid, query, ref = ref_entry
+    return {**base, "branch_id": branch_id, "target_id": tid, "query": query, "ref_t": ref.t, "ref_x": ref.x,
+            "ref_u": ref.u, "identity": identity, "regime": regime, "randomize_dynamics": False}
+
+
+def run(ctx):
+    from singer.io.foxglove import FlightLog
+
+    cfg = ctx.cfg.evaluate
+    image_size = (int(ctx.cfg.camera.width), int(ctx.cfg.camera.height))
+    paths = world_paths(ctx)
+    refs = {"train": references_by_branch(ctx.input("expert.trajectories"), "train"),
+            "unseen": references_by_branch(ctx.input("expert.trajectories"), "unseen")}
+    import pyarrow.parquet as pq
+
+    launches = {int(b) for b in pq.read_table(ctx.input("expert.launches")).column("launch_id").to_pylist()}
+    launches &= set(refs["unseen"])
+    if int(cfg.unseen_per_object) >= 0:
+        per_target: dict[int, list[int]] = {}
+        for b in sorted(launches):
+            per_target.setdefault(refs["unseen"][b][0], []).append(b)
+        launches = {b for bs in per_target.values() for b in bs[: int(cfg.unseen_per_object)]}
+    hard = json.loads(ctx.input("failures.hard").read_text())
+    learned = str(ctx.cfg.perception.eval_backend)
+    perception = {learned: perception_paths(ctx, learned)}
+
+    def policy_paths(name):
+        return {"weights": str(ctx.input(f"{name}.weights")), "config": str(ctx.input(f"{name}.config"))}
+
+    plan = [(name, learned, ("seen", "unseen", "hard") if name == "dagger@centroid" else ("seen", "unseen"))
+            for name in TABLE1]
+    plan += [(name, learned, ("unseen", "hard")) for name in IQL]
+    rows = {k: [] for k in ("policy", "regime", "perception", "query", "episode", "branch_id", "outcome", "success",
+                            "collision", "final_distance_m", "steps", "traj_pos_m")}
+    logged = []
+
+    def fly(name, backend, regimes):
+        base = job_base(ctx, paths, perception[backend], image_size, policy_paths(name))
+        jobs = episode_jobs(base, refs, int(cfg.seen_per_object), launches, hard, ctx.seed, regimes)
+        for i, job in enumerate(jobs):
+            job["keep_images"] = len(logged) + i < int(cfg.mcap_episodes) and name == "dagger@centroid"
+        results = ctx.map(policy_episode, jobs, desc=f"evaluate {name} ({backend})")
+        for i, (job, res) in enumerate(zip(jobs, results)):
+            rows["policy"].append(name)
+            rows["regime"].append(job["regime"])
+            rows["perception"].append(backend)
+            rows["query"].append(job["query"])
+            rows["episode"].append(i)
+            rows["branch_id"].append(int(job["branch_id"]))
+            rows["outcome"].append(res["outcome"])
+            rows["success"].append(res["outcome"] == "success")
+            rows["collision"].append(res["outcome"] == "collision")
+            rows["final_distance_m"].append(float(res["final_distance"]))
+            rows["steps"].append(len(res["times"]))
+            rows["traj_pos_m"].append(np.asarray(res["true_states"])[:, :3].astype(np.float32).reshape(-1).tolist())
+            if job["keep_images"]:
+                logged.append((name, backend, job, res))
+        return results
+
+    for name, backend, regimes in plan:
+        fly(name, backend, regimes)
+    # The best Table-1 policy on seen flights, again with the oracle heatmaps.
+    success = {}
+    for name in TABLE1:
+        mask = [p == name and r == "seen" for p, r in zip(rows["policy"], rows["regime"])]
+        success[name] = float(np.mean([s for s, m in zip(rows["success"], mask) if m])) if any(mask) else 0.0
+    best = max(TABLE1, key=lambda n: (success[n], TABLE1.index(n)))
+    oracle = str(cfg.oracle_backend)
+    if oracle != learned:
+        perception[oracle] = perception_paths(ctx, oracle)
+        fly(best, oracle, ("seen", "unseen"))
+
+    import pyarrow as pa
+
+    out = dict(rows)
+    out["final_distance_m"] = pa.array(out["final_distance_m"], pa.float32())
+    out["traj_pos_m"] = pa.array(out["traj_pos_m"], pa.list_(pa.float32()))
+    write_table(ctx.output("episodes"), out)
+    with FlightLog(ctx.output("mcap")) as log:
+        for k, (name, backend, job, res) in enumerate(logged):
+            topic = f"/eval/{name}/{job['regime']}/{k}"
+            for j, t in enumerate(res["times"]):
+                st = res["true_states"][j]
+                log.pose(topic + "/pose", t, st[:3], st[6:10])
+                log.image(topic + "/camera", t, res["rgb"][j])
+                log.image(topic + "/heatmap", t, res["heatmap_turbo"][j])
+                log.step_info(topic + "/info", t, res["executed_cmds"][j], bearing=res["centroid"][j][0],
+                              elevation=res["centroid"][j][1], size=res["centroid"][j][2],
+                              confidence=res["centroid"][j][3])
+    ctx.summary.update(episodes=len(rows["policy"]), best_policy=best, seen_success=success)

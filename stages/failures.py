@@ -1,0 +1,91 @@
+"""failures: the hard branches where the centroid DAgger policy fails, as an offline dataset.
+
+The policy flies every training branch from a perturbed start; the branches it fails are
+the hard ones (at most `max_hard`). On each, the pilot episode is kept, and the expert
+flies the same start while the policy watches, so both episodes carry the policy's own
+input features at every step. Rewards follow the paper's eq. 3.
+"""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+
+from stages.augment import references_by_branch
+from stages.common import perception_paths, world_paths, write_table
+from stages.dagger import rollout_jobs
+from stages.rollouts import job_base, policy_episode
+
+SUCCESS_REWARD = 1000.0
+COLLISION_REWARD = -1000.0
+
+
+def step_rewards(in_view: np.ndarray, outcome: str) -> tuple[np.ndarray, np.ndarray]:
+    """Eq. 3: -1 + 0.5 v per step, +1000 / -1000 at a success / collision end; terminal flags.
+
+    Every episode's last step is terminal: a timeout has no successor state in the log to
+    bootstrap from.
+    """
+    rewards = -1.0 + 0.5 * np.asarray(in_view, dtype=np.float64)
+    if outcome == "success":
+        rewards[-1] = SUCCESS_REWARD
+    elif outcome == "collision":
+        rewards[-1] = COLLISION_REWARD
+    terminals = np.zeros(len(rewards), bool)
+    terminals[-1] = True
+    return rewards, terminals
+
+
+def run(ctx):
+    cfg = ctx.cfg.failures
+    image_size = (int(ctx.cfg.camera.width), int(ctx.cfg.camera.height))
+    paths = world_paths(ctx)
+    perception = perception_paths(ctx, str(ctx.cfg.perception.eval_backend))
+    refs = references_by_branch(ctx.input("expert.trajectories"))
+    policy = {"weights": str(ctx.input("dagger@centroid.weights")), "config": str(ctx.input("dagger@centroid.config"))}
+    base = job_base(ctx, paths, perception, image_size, policy)
+    base["keep_features"] = True
+    jobs = rollout_jobs(base, refs, len(refs), "failures", ctx.seed, 0, label=False)
+    pilots = ctx.map(policy_episode, jobs, desc="pilot episodes")
+    failed = [i for i, res in enumerate(pilots) if res["outcome"] != "success"]
+    hard = failed[: int(cfg.max_hard)]
+    # The expert on the same starts: it executes every step, the policy only observes.
+    expert_jobs = [{**jobs[i], "label": True, "beta": 1.0} for i in hard]
+    experts = ctx.map(policy_episode, expert_jobs, desc="expert episodes") if expert_jobs else []
+
+    cols = {k: [] for k in ("episode", "source", "branch_id", "query", "step", "reward", "terminal", "outcome")}
+    arrays = {"obs": [], "action": [], "next_obs": []}
+    episode = 0
+    for source, indices, results in (("pilot", hard, [pilots[i] for i in hard]), ("expert", hard, experts)):
+        for i, res in zip(indices, results):
+            feats = res["head_features"].astype(np.float32)
+            n = len(feats)
+            rewards, terminals = step_rewards(res["in_view"], res["outcome"])
+            cols["episode"] += [episode] * n
+            cols["source"] += [source] * n
+            cols["branch_id"] += [jobs[i]["branch_id"]] * n
+            cols["query"] += [jobs[i]["query"]] * n
+            cols["step"] += list(range(n))
+            cols["reward"] += rewards.tolist()
+            cols["terminal"] += terminals.tolist()
+            cols["outcome"] += [res["outcome"]] * n
+            arrays["obs"].append(feats)
+            arrays["action"].append(res["executed_cmds"].astype(np.float32))
+            arrays["next_obs"].append(np.concatenate([feats[1:], feats[-1:]]))
+            episode += 1
+    if not hard:
+        ctx.log.warning("the policy failed no training branch: the offline dataset is empty")
+    out = dict(cols)
+    width = pilots[0]["head_features"].shape[1]
+    for name, parts in arrays.items():
+        out[name] = np.concatenate(parts) if parts else np.zeros((0, width if name != "action" else 4), np.float32)
+    write_table(ctx.output("offline"), out)
+    hard_branches = [{"branch_id": jobs[i]["branch_id"], "identity": jobs[i]["identity"], "query": jobs[i]["query"],
+                      "pilot_outcome": pilots[i]["outcome"]} for i in hard]
+    ctx.output("hard").write_text(json.dumps(hard_branches, sort_keys=True, indent=1))
+    outcomes = [pilots[i]["outcome"] for i in hard]
+    ctx.summary.update(branches=len(jobs), failed=len(failed), hard=len(hard),
+                       pilot_success=sum(r["outcome"] == "success" for r in pilots) / max(1, len(pilots)),
+                       hard_outcomes={o: outcomes.count(o) for o in sorted(set(outcomes))},
+                       expert_success_on_hard=sum(r["outcome"] == "success" for r in experts) / max(1, len(experts)))

@@ -1,0 +1,120 @@
+"""report: the paper's tables and figures from this run, each naming the artifacts it used.
+
+Writes report.md and the PNG figures into the store and copies them to `reports/latest/`
+in the project, where a person opens them.
+"""
+
+from __future__ import annotations
+
+import json
+import shutil
+
+import numpy as np
+
+from stages.common import load_field, load_scene, read_table, world_paths
+
+FIGURES = ("outcomes", "dagger_curve", "trajectories", "heatmaps", "failures", "bc_loss")
+SOURCES = ("evaluate.episodes", "dagger@plain.rounds", "dagger@centroid.rounds", "bc@plain.curves",
+           "bc@centroid.curves", "scene.ply", "heatmaps.heatmaps", "perception_train.metrics",
+           "dagger@centroid.weights", "iql@full.weights", "iql@head.weights")
+
+
+def occupancy_slice(field, altitude: float, radius: float = 0.15):
+    """Top-down obstacles at flight altitude: (H, W) bool with row 0 at ymin, and its extent."""
+    lo, hi = np.asarray(field.bounds[0]), np.asarray(field.bounds[1])
+    step = max(float(field.voxel), 0.05)
+    xs = np.arange(lo[0], hi[0] + 1e-9, step)
+    ys = np.arange(lo[1], hi[1] + 1e-9, step)
+    gx, gy = np.meshgrid(xs, ys)
+    pts = np.stack([gx.ravel(), gy.ravel(), np.full(gx.size, altitude)], axis=1)
+    occ = (np.asarray(field.clearance(pts)) < radius).reshape(gy.shape)
+    return occ, (float(xs[0]), float(xs[-1]), float(ys[0]), float(ys[-1]))
+
+
+def heatmap_examples(samples_path, heatmaps_path, width: int, height: int, count: int) -> list[dict]:
+    """A few evenly spaced samples: RGB, raw heatmap and its centroid features."""
+    import pyarrow.parquet as pq
+
+    samples = pq.ParquetFile(samples_path)
+    heat = pq.ParquetFile(heatmaps_path)
+    n = samples.metadata.num_rows
+    picks = np.linspace(0, n - 1, num=min(count, n)).astype(int) if n else []
+    s_tab = samples.read(columns=["sample_id", "query", "rgb"])
+    h_tab = heat.read(columns=["sample_id", "heatmap", "bearing", "elevation", "size"])
+    out = []
+    for i in picks:
+        i = int(i)
+        out.append({
+            "rgb": np.frombuffer(s_tab.column("rgb")[i].as_py(), np.uint8).reshape(height, width, 3),
+            "heatmap": np.frombuffer(h_tab.column("heatmap")[i].as_py(), np.uint8).reshape(height, width),
+            "centroid": tuple(float(h_tab.column(c)[i].as_py()) for c in ("bearing", "elevation", "size")),
+            "title": f"{s_tab.column('query')[i].as_py()} (sample {s_tab.column('sample_id')[i].as_py()})",
+        })
+    return out
+
+
+def run(ctx):
+    import pyarrow as pa
+
+    from singer.report.figures import (plot_failure_examples, plot_heatmap_examples, plot_topdown_trajectories,
+                                       sample_episodes, standard_figures)
+    from singer.report.markdown import build_report
+    from singer.report.tables import load_episodes, outcome_breakdown, table1_seen
+
+    paths = world_paths(ctx)
+    scene = load_scene(paths["ply"], paths["meta"])
+    field = load_field(paths["field"])
+    episode_table = read_table(ctx.input("evaluate.episodes"))
+    episodes = load_episodes(episode_table)  # validated rows for the tables; figures need the trajectories too
+    rounds = pa.concat_tables([read_table(ctx.input(f"dagger@{v}.rounds")) for v in ("plain", "centroid")])
+    curves = pa.concat_tables([read_table(ctx.input(f"bc@{v}.curves")) for v in ("plain", "centroid")])
+    sources = {name: _hash_of(ctx, name) for name in SOURCES}
+
+    rows1 = table1_seen(episodes)
+    success = {r.keys["policy"] if isinstance(r.keys, dict) else r.keys[0]: r.summary.success.rate or 0.0 for r in rows1}
+    best = max(success, key=lambda k: success[k]) if success else "dagger@centroid"
+
+    out_dir = ctx.output("report").parent
+    figure_files = standard_figures(out_dir, breakdown=outcome_breakdown(episodes), rounds=rounds, curves=curves)
+    for name, produced in figure_files.items():
+        target = ctx.output(name)
+        if (out_dir / produced) != target:
+            shutil.move(out_dir / produced, target)
+    mid_altitude = float(np.mean(np.asarray(scene.bounds)[:, 2].clip(0.8, 1.6)))
+    occ, extent = occupancy_slice(field, altitude=min(max(mid_altitude, 0.8), 1.6))
+    targets = {t.query: list(map(float, t.centroid)) for t in scene.targets}
+    plot_topdown_trajectories(ctx.output("trajectories"), occupancy=occ, extent=extent, targets=targets,
+                              episodes=sample_episodes(episode_table, policy=best, regime="seen", per_outcome=4),
+                              title=f"{best}: seen flights")
+    failed = sample_episodes(episode_table, policy=best, outcomes=("collision", "out_of_sight", "timeout"), per_outcome=3)
+    plot_failure_examples(ctx.output("failures"), occupancy=occ, extent=extent, episodes=failed, targets=targets)
+    width, height = int(ctx.cfg.camera.width), int(ctx.cfg.camera.height)
+    plot_heatmap_examples(ctx.output("heatmaps"), heatmap_examples(ctx.input("augment.samples"), ctx.input("heatmaps.heatmaps"),
+                                                                  width, height, int(ctx.cfg.report.examples)))
+    metrics = json.loads(ctx.input("perception_train.metrics").read_text())
+    notes = [f"Learned segmenter (held-out): IoU {_fmt(metrics.get('iou'))} (chance {_fmt(metrics.get('iou_all_positive'))}), "
+             f"distractor false-positive rate {_fmt(metrics.get('distractor_fpr'))} over "
+             f"{metrics.get('distractor_frames', 0)} distractor-only frames, miss rate {_fmt(metrics.get('miss_rate'))}."]
+    text = build_report(episodes=episodes, rounds=rounds, curves=curves, sources=sources,
+                        figures={name: ctx.output(name).name for name in FIGURES}, best_policy=best, notes=notes)
+    ctx.output("report").write_text(text)
+    latest = ctx.project_dir / "reports" / "latest"
+    latest.mkdir(parents=True, exist_ok=True)
+    for name in ("report",) + FIGURES:
+        shutil.copyfile(ctx.output(name), latest / ctx.output(name).name)
+    ctx.summary.update(best_policy=best, episodes=len(episodes),
+                       report=str(latest / "report.md"))
+
+
+def _fmt(value) -> str:
+    return "n/a" if value is None else f"{float(value):.3f}"
+
+
+def _hash_of(ctx, name: str) -> str:
+    import hashlib
+
+    digest = hashlib.sha256()
+    with open(ctx.input(name), "rb") as f:
+        for block in iter(lambda: f.read(1 << 20), b""):
+            digest.update(block)
+    return digest.hexdigest()

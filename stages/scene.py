@@ -1,0 +1,31 @@
+"""scene: build the procedural room (or load a user's 3DGS PLY) and its distance field."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+
+def run(ctx):
+    from singer.sim.collision import DistanceField
+    from singer.sim.ply import read_scene, write_scene
+    from singer.sim.room import build_room
+
+    cfg = ctx.cfg.scene
+    if cfg.kind == "room":
+        scene = build_room(seed=int(cfg.seed), density=float(cfg.density))
+    elif cfg.kind == "ply":
+        yaml_path = Path(cfg.yaml) if cfg.get("yaml") else None
+        scene = read_scene(Path(cfg.path), yaml_path)
+    else:
+        raise ValueError(f"scene.kind must be 'room' or 'ply', got {cfg.kind!r}")
+    write_scene(scene, ctx.output("ply"), ctx.output("meta"))
+
+    col = ctx.cfg.collision
+    field = DistanceField.from_scene(scene, voxel=float(col.voxel_m), opacity_min=float(col.opacity_min),
+                                     outlier_neighbors=int(col.outlier_neighbors),
+                                     outlier_sigma=float(col.outlier_sigma))
+    field.save(ctx.output("field"))
+    ctx.summary.update(gaussians=scene.num_gaussians, labels=len(scene.label_names),
+                       targets=[t.query for t in scene.targets])
+    ctx.log.info("scene %s: %d Gaussians, %d labels, targets %s", scene.name, scene.num_gaussians,
+                 len(scene.label_names), [t.query for t in scene.targets])
