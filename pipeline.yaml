@@ -26,13 +26,14 @@ stages:
     code: [stages/perception_train.py, stages/common.py, singer/sim, singer/perception]
     params: [perception, camera]
     deps: [scene.ply, scene.meta, scene.field]
-    outs: {weights: segmenter.safetensors, config: segmenter.json, metrics: metrics.json}
+    outs: {weights: segmenter.safetensors, config: segmenter.json, metrics: metrics.json,
+           embeddings: text_embeddings.npz}
 
   heatmaps:
     run: stages.heatmaps:run
     code: [stages/heatmaps.py, stages/common.py, singer/sim, singer/perception]
     params: [perception, camera]
-    deps: [scene.ply, scene.meta, scene.field, augment.samples, perception_train.weights, perception_train.config]
+    deps: [scene.ply, scene.meta, scene.field, augment.samples, perception_train.weights, perception_train.config, perception_train.embeddings]
     outs: {heatmaps: heatmaps.parquet}
 
   bc:
@@ -54,7 +55,7 @@ stages:
     params: [dagger, policy, camera, sim, augment, expert.mpc, perception]
     deps: [bc@${variant}.weights, bc@${variant}.config, scene.ply, scene.meta, scene.field,
            expert.trajectories, augment.samples, heatmaps.heatmaps,
-           perception_train.weights, perception_train.config]
+           perception_train.weights, perception_train.config, perception_train.embeddings]
     outs: {weights: policy.safetensors, config: policy.json, rounds: rounds.parquet}
 
   failures:
@@ -62,7 +63,7 @@ stages:
     code: [stages/failures.py, stages/common.py, singer/sim, singer/expert, singer/perception, singer/policy, singer/learn]
     params: [failures, sim, camera, augment, expert.mpc, perception]
     deps: [dagger@centroid.weights, dagger@centroid.config, scene.ply, scene.meta, scene.field,
-           expert.trajectories, perception_train.weights, perception_train.config]
+           expert.trajectories, perception_train.weights, perception_train.config, perception_train.embeddings]
     outs: {offline: offline.parquet, hard: hard_branches.json}
 
   iql:
@@ -80,7 +81,7 @@ stages:
     code: [stages/evaluate.py, stages/common.py, singer/sim, singer/expert, singer/perception, singer/policy, singer/learn, singer/io]
     params: [evaluate, sim, camera, perception, expert.mpc, augment]
     deps: [scene.ply, scene.meta, scene.field, expert.trajectories, expert.launches,
-           failures.hard, perception_train.weights, perception_train.config,
+           failures.hard, perception_train.weights, perception_train.config, perception_train.embeddings,
            bc@plain.weights, bc@plain.config, bc@centroid.weights, bc@centroid.config,
            dagger@plain.weights, dagger@plain.config, dagger@centroid.weights, dagger@centroid.config,
            iql@full.weights, iql@full.config, iql@head.weights, iql@head.config]

@@ -55,7 +55,7 @@ def fixed_list(table, name: str, dtype=np.float64) -> np.ndarray:
     """A fixed_size_list column as a (rows, width) array."""
     col = table.column(name).combine_chunks()
     width = col.type.list_size
-    return np.asarray(col.flatten().to_numpy(zero_copy_only=False), dtype=dtype).reshape(-1, width)
+    return np.array(col.flatten().to_numpy(zero_copy_only=False), dtype=dtype).reshape(-1, width)
 
 
 @functools.lru_cache(maxsize=4)
@@ -99,15 +99,22 @@ def chunks(items: list, size: int) -> list[list]:
 
 @functools.lru_cache(maxsize=4)
 def load_heatmap_backend(kind: str, ply: str, meta: str, seg_weights: str | None, seg_config: str | None,
-                         clipseg_path: str | None):
-    """The one heatmap code path that training data, DAgger and evaluation all go through."""
+                         clipseg_path: str | None, embeddings: str | None = None):
+    """The one heatmap code path that training data, DAgger and evaluation all go through.
+
+    `embeddings` (perception_train's text embeddings of the labels and queries) spares each
+    worker process from loading the text model.
+    """
     from singer.perception.backend import make_heatmap_backend
     from singer.perception.segmenter import load_segmenter
-    from singer.perception.text import get_text_encoder
+    from singer.perception.text import get_text_encoder, load_embeddings
 
     scene = load_scene(ply, meta)
+    encoder = get_text_encoder()
+    if embeddings:
+        encoder.preload(*load_embeddings(Path(embeddings)))
     segmenter = load_segmenter(Path(seg_weights), Path(seg_config)) if kind == "learned" else None
-    return make_heatmap_backend(kind, label_names=list(scene.label_names), text_encoder=get_text_encoder(),
+    return make_heatmap_backend(kind, label_names=list(scene.label_names), text_encoder=encoder,
                                 segmenter=segmenter, clipseg_path=clipseg_path)
 
 
@@ -118,4 +125,5 @@ def perception_paths(ctx, kind: str) -> dict:
     return {"kind": kind, "ply": paths["ply"], "meta": paths["meta"],
             "seg_weights": str(ctx.input("perception_train.weights")),
             "seg_config": str(ctx.input("perception_train.config")),
-            "clipseg_path": str(clip) if clip else None}
+            "clipseg_path": str(clip) if clip else None,
+            "embeddings": str(ctx.input("perception_train.embeddings"))}

@@ -25,9 +25,9 @@ def run(ctx):
     losses = []
     if table.num_rows:
         data = {"obs": fixed_list(table, "obs", np.float32), "actions": fixed_list(table, "action", np.float32),
-                "rewards": table.column("reward").to_numpy().astype(np.float32),
+                "rewards": np.array(table.column("reward").to_numpy(), dtype=np.float32),
                 "next_obs": fixed_list(table, "next_obs", np.float32),
-                "terminals": table.column("terminal").to_numpy().astype(np.float32)}
+                "terminals": np.array(table.column("terminal").to_numpy(zero_copy_only=False), dtype=np.float32)}
         steps = int(cfg.steps_full if mode == "full" else cfg.steps_head)
         icfg = IQLConfig(expectile=float(cfg.expectile), temperature=float(cfg.temperature), gamma=float(cfg.gamma),
                          tau=float(cfg.tau), lr=float(cfg.lr), batch_size=int(cfg.batch_size), steps=steps, mode=mode,

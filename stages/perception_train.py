@@ -44,7 +44,7 @@ def random_views(scene, field, n: int, rng: np.random.Generator, altitude_band=(
 def run(ctx):
     from singer.perception.segmenter import save_segmenter, train_segmenter
     from singer.perception.similarity import label_relevance, similarity_heatmap
-    from singer.perception.text import get_text_encoder
+    from singer.perception.text import get_text_encoder, save_embeddings
 
     cfg = ctx.cfg.perception.train
     width, height = int(ctx.cfg.camera.width), int(ctx.cfg.camera.height)
@@ -84,6 +84,8 @@ def run(ctx):
     metrics = {**metrics, "frames": n, "distractor_only_frames": int(distractor_only.sum()), "queries": queries,
                "distractor_labels": {q: [scene.label_names[d] for d in ds] for q, ds in zip(queries, distractors)}}
     save_segmenter(model, ctx.output("weights"), ctx.output("config"))
+    texts = list(scene.label_names) + [q for q in queries if q not in scene.label_names]
+    save_embeddings(ctx.output("embeddings"), texts, encoder.embed(texts))
     ctx.output("metrics").write_text(json.dumps(metrics, sort_keys=True, indent=1))
     scalars = {k: v for k, v in metrics.items() if isinstance(v, (int, float)) and not isinstance(v, bool)}
     ctx.summary.update(scalars)

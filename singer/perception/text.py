@@ -115,6 +115,27 @@ class TextEncoder:
         """Embedding of one string, shape (384,)."""
         return self.embed([text])[0]
 
+    def preload(self, texts: list[str], vectors: np.ndarray) -> None:
+        """Seed the cache with embeddings computed earlier: the model then loads only for a
+        string that is not among them (rollout workers never need it for known queries)."""
+        vectors = np.asarray(vectors, dtype=np.float32)
+        if vectors.shape != (len(texts), EMBED_DIM):
+            raise PerceptionConfigError(f"preloaded embeddings have shape {vectors.shape}, expected ({len(texts)}, {EMBED_DIM})")
+        with self._lock:
+            for text, vector in zip(texts, vectors):
+                self._cache[str(text)] = vector.copy()
+
+
+def save_embeddings(path: str | os.PathLike, texts: list[str], vectors: np.ndarray) -> None:
+    """Texts and their embeddings as an .npz of plain arrays (no pickle), byte-deterministic."""
+    with open(path, "wb") as f:
+        np.savez(f, texts=np.asarray(list(texts), dtype=np.str_), vectors=np.asarray(vectors, dtype=np.float32))
+
+
+def load_embeddings(path: str | os.PathLike) -> tuple[list[str], np.ndarray]:
+    with np.load(path, allow_pickle=False) as z:
+        return [str(t) for t in z["texts"]], z["vectors"].astype(np.float32)
+
 
 _SHARED: TextEncoder | None = None
 _SHARED_LOCK = threading.Lock()
