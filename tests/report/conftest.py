@@ -1,7 +1,15 @@
 """Fixtures for the report tests; the data lives in report_testdata."""
 
+import sys
+from pathlib import Path
+
 import pytest
-from report_testdata import make_curves, make_episodes, make_rounds, SPEC
+
+# pytest runs in importlib mode (test basenames repeat across folders), which puts no test
+# folder on sys.path; the shared test data module lives beside this file.
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+
+from report_testdata import SPEC, make_curves, make_episodes, make_rounds  # noqa: E402
 
 
 @pytest.fixture
