@@ -42,7 +42,7 @@ def test_every_stage_runs_and_writes_its_artifacts(tiny_run):
     for stage in ("scene", "expert", "augment", "perception_train", "heatmaps", "bc@plain", "bc@centroid",
                   "dagger@plain", "dagger@centroid", "failures", "iql@full", "iql@head", "evaluate", "report"):
         assert stage in names
-    assert all(r["status"] == "ran" for r in results), results
+    assert [r["stage"] for r in results if r["status"] != "ran"] == []
     shown = json.loads(singer(project, "show", "evaluate", "--json").stdout)
     episodes = next(o for o in shown["outputs"] if o["name"] == "episodes")
     assert episodes["rows"] > 0 and "outcome" in episodes["columns"]
@@ -60,6 +60,6 @@ def test_report_has_the_papers_tables(tiny_run):
 def test_rerun_is_cached_and_lineage_reaches_the_scene(tiny_run):
     project, _ = tiny_run
     again = json.loads(singer(project, "run", "profile=tiny", "--json").stdout)
-    assert all(r["status"] == "cached" for r in again)
+    assert [r["stage"] for r in again if r["status"] != "cached"] == []
     lineage = singer(project, "lineage", "report", "profile=tiny", "--json").stdout
     assert "scene" in lineage and "evaluate" in lineage

@@ -108,41 +108,82 @@ def _device_of(model: nn.Module) -> torch.device:
     return next(model.parameters()).device
 
 
-def evaluate_command_loss(model: SVNet, stream: Iterable[dict[str, torch.Tensor]], cache: FrozenVisionCache | None = None) -> float:
-    """Mean squared error (per element) of the commands against the expert's, eval mode,
-    on the model's device."""
+def _mean_squared_error(model: SVNet, stream: Iterable[dict[str, torch.Tensor]],
+                        predict: Callable[[dict[str, torch.Tensor]], tuple[torch.Tensor, torch.Tensor]]) -> float:
+    """Per-element MSE of `predict(batch) -> (prediction, target)` over the stream, eval mode,
+    on the model's device; the model's train/eval mode is restored after."""
     was_training = model.training
     model.eval()
     device = _device_of(model)
     total, count = 0.0, 0
     with torch.no_grad():
         for batch in stream:
-            batch = _to(batch, device)
-            out = _command_output(model, batch, cache)
-            total += float(nn.functional.mse_loss(out, batch["target"], reduction="sum"))
-            count += batch["target"].numel()
+            pred, target = predict(_to(batch, device))
+            total += float(nn.functional.mse_loss(pred, target, reduction="sum"))
+            count += target.numel()
     model.train(was_training)
     if count == 0:
         raise ValueError("validation stream yielded no rows (empty validation split?)")
     return total / count
+
+
+def evaluate_command_loss(model: SVNet, stream: Iterable[dict[str, torch.Tensor]], cache: FrozenVisionCache | None = None) -> float:
+    """Mean squared error (per element) of the commands against the expert's, eval mode,
+    on the model's device."""
+    return _mean_squared_error(model, stream, lambda batch: (_command_output(model, batch, cache), batch["target"]))
 
 
 def evaluate_history_loss(model: SVNet, stream: Iterable[dict[str, torch.Tensor]]) -> float:
     """Mean squared error (per element) of the predicted mass / thrust factors."""
-    was_training = model.training
-    model.eval()
-    device = _device_of(model)
-    total, count = 0.0, 0
-    with torch.no_grad():
-        for batch in stream:
-            batch = _to(batch, device)
-            pred = model.history.predict_factors(batch["history"])
-            total += float(nn.functional.mse_loss(pred, batch["mass_thrust"], reduction="sum"))
-            count += batch["mass_thrust"].numel()
-    model.train(was_training)
-    if count == 0:
-        raise ValueError("validation stream yielded no rows (empty validation split?)")
-    return total / count
+    return _mean_squared_error(
+        model, stream, lambda batch: (model.history.predict_factors(batch["history"]), batch["mass_thrust"]))
+
+
+def _fit_best_epoch(
+    trained: nn.Module,
+    params: Iterable[nn.Parameter],
+    train_stream_factory: StreamFactory,
+    val_stream_factory: StreamFactory,
+    training_loss: Callable[[dict[str, torch.Tensor]], tuple[torch.Tensor, int]],
+    validation_loss: Callable[[Iterable[dict[str, torch.Tensor]]], float],
+    *,
+    epochs: int,
+    lr: float,
+    progress: Progress,
+    seed: int,
+    phase: str,
+    device: torch.device | str,
+) -> tuple[dict[str, torch.Tensor], list[dict]]:
+    """Adam over `params` for `epochs`; `training_loss(batch) -> (loss, rows)` per batch,
+    `validation_loss(stream)` per epoch. Loads the best-validation weights into `trained` and
+    returns them (on the CPU) with the curve rows {phase, epoch, train_loss, val_loss}."""
+    curves: list[dict] = []
+    with deterministic(seed):
+        opt = torch.optim.Adam(params, lr=lr)
+        best_val, best_state = math.inf, state_dict_copy(trained)
+        for epoch in range(1, epochs + 1):
+            trained.train()
+            total, count = 0.0, 0
+            for batch in train_stream_factory(epoch):
+                loss, n = training_loss(_to(batch, device))
+                _check_finite(loss, phase, epoch, "training")
+                opt.zero_grad(set_to_none=True)
+                loss.backward()
+                opt.step()
+                total += loss.item() * n
+                count += n
+            if count == 0:
+                raise ValueError("training stream yielded no batches (empty training split?)")
+            val = validation_loss(val_stream_factory(epoch))
+            _check_finite(torch.tensor(val), phase, epoch, "validation")
+            row = {"phase": phase, "epoch": epoch, "train_loss": total / count, "val_loss": val}
+            curves.append(row)
+            if progress is not None:
+                progress(dict(row))
+            if val < best_val:
+                best_val, best_state = val, state_dict_copy(trained)
+        trained.load_state_dict(best_state)
+    return best_state, curves
 
 
 def train_history_net(
@@ -156,42 +197,22 @@ def train_history_net(
     seed: int = 0,
     device: str | torch.device = "cpu",
 ) -> list[dict]:
-    """The "parameter" step: fit history -> (mass factor, thrust factor) by MSE with Adam,
+    """MSE on the (mass factor, thrust factor) labels with Adam over the history net only;
     keep the best-validation epoch, then freeze the history net. Returns the curve rows
     {phase: "history", epoch, train_loss, val_loss}. Batches need no images."""
     if epochs < 1:
         raise ValueError(f"epochs must be >= 1, got {epochs}")
     if model.is_frozen("history"):
         model.unfreeze("history")
-    curves: list[dict] = []
-    with deterministic(seed):
-        opt = torch.optim.Adam(model.history.parameters(), lr=lr)
-        best_val, best_state = math.inf, state_dict_copy(model.history)
-        for epoch in range(1, epochs + 1):
-            model.history.train()
-            total, count = 0.0, 0
-            for batch in train_stream_factory(epoch):
-                batch = _to(batch, device)
-                pred = model.history.predict_factors(batch["history"])
-                loss = nn.functional.mse_loss(pred, batch["mass_thrust"])
-                _check_finite(loss, "history", epoch, "training")
-                opt.zero_grad(set_to_none=True)
-                loss.backward()
-                opt.step()
-                n = batch["mass_thrust"].shape[0]
-                total += loss.item() * n
-                count += n
-            if count == 0:
-                raise ValueError("training stream yielded no batches (empty training split?)")
-            val = evaluate_history_loss(model, val_stream_factory(epoch))
-            _check_finite(torch.tensor(val), "history", epoch, "validation")
-            row = {"phase": "history", "epoch": epoch, "train_loss": total / count, "val_loss": val}
-            curves.append(row)
-            if progress is not None:
-                progress(dict(row))
-            if val < best_val:
-                best_val, best_state = val, state_dict_copy(model.history)
-        model.history.load_state_dict(best_state)
+
+    def training_loss(batch: dict[str, torch.Tensor]) -> tuple[torch.Tensor, int]:
+        pred = model.history.predict_factors(batch["history"])
+        return nn.functional.mse_loss(pred, batch["mass_thrust"]), batch["mass_thrust"].shape[0]
+
+    _, curves = _fit_best_epoch(
+        model.history, model.history.parameters(), train_stream_factory, val_stream_factory, training_loss,
+        lambda stream: evaluate_history_loss(model, stream),
+        epochs=epochs, lr=lr, progress=progress, seed=seed, phase="history", device=device)
     model.freeze_history()
     return curves
 
@@ -231,34 +252,14 @@ def train_command(
     params = [p for name, p in model.named_parameters() if p.requires_grad and not name.startswith("history.")]
     if not params:
         raise ValueError("nothing to train: every part of the model is frozen")
-    curves: list[dict] = []
-    with deterministic(seed):
-        opt = torch.optim.Adam(params, lr=lr)
-        best_val, best_state = math.inf, state_dict_copy(model)
-        for epoch in range(1, epochs + 1):
-            model.train()
-            total, count = 0.0, 0
-            for batch in train_stream_factory(epoch):
-                batch = _to(batch, device)
-                out = _command_output(model, batch, cache)
-                loss = nn.functional.mse_loss(out, batch["target"])
-                _check_finite(loss, phase, epoch, "training")
-                opt.zero_grad(set_to_none=True)
-                loss.backward()
-                opt.step()
-                n = batch["target"].shape[0]
-                total += loss.item() * n
-                count += n
-            if count == 0:
-                raise ValueError("training stream yielded no batches (empty training split?)")
-            val = evaluate_command_loss(model, val_stream_factory(epoch), cache)
-            _check_finite(torch.tensor(val), phase, epoch, "validation")
-            row = {"phase": phase, "epoch": epoch, "train_loss": total / count, "val_loss": val}
-            curves.append(row)
-            if progress is not None:
-                progress(dict(row))
-            if val < best_val:
-                best_val, best_state = val, state_dict_copy(model)
-        model.load_state_dict(best_state)
+
+    def training_loss(batch: dict[str, torch.Tensor]) -> tuple[torch.Tensor, int]:
+        out = _command_output(model, batch, cache)
+        return nn.functional.mse_loss(out, batch["target"]), batch["target"].shape[0]
+
+    best_state, curves = _fit_best_epoch(
+        model, params, train_stream_factory, val_stream_factory, training_loss,
+        lambda stream: evaluate_command_loss(model, stream, cache),
+        epochs=epochs, lr=lr, progress=progress, seed=seed, phase=phase, device=device)
     model.eval()
     return best_state, curves

@@ -215,33 +215,6 @@ def shutdown_ray() -> None:
         _ray_started_here = False
 
 
-def _ray_call(project: str, module_name: str, qualname: str, item: Any) -> Any:
-    """Runs on a Ray worker: import `fn` from the project (not from the worker's cwd), call it.
-
-    Ray puts the driver's working directory first on a worker's sys.path, which may hold
-    another project's `stages/`; so the function travels by name and is imported here with
-    the project first on sys.path. On a remote cluster the project is the job's working_dir.
-    """
-    import importlib
-
-    root = project if os.path.isdir(project) else os.getcwd()
-    if sys.path[:1] != [root]:
-        if root in sys.path:
-            sys.path.remove(root)
-        sys.path.insert(0, root)
-    top = module_name.split(".", 1)[0]
-    loaded = sys.modules.get(top)
-    if loaded is not None:
-        locations = [os.path.dirname(str(p)) for p in getattr(loaded, "__path__", [])]
-        if locations and root not in locations:
-            for name in [n for n in sys.modules if n == top or n.startswith(top + ".")]:
-                del sys.modules[name]
-    fn: Any = importlib.import_module(module_name)
-    for part in qualname.split("."):
-        fn = getattr(fn, part)
-    return fn(item)
-
-
 def make_executor(executor_cfg: dict | None, project: Path) -> Executor:
     cfg = dict(executor_cfg or {})
     kind = cfg.get("kind", "local")

@@ -31,22 +31,21 @@ NOMINAL_DT = 1.0 / CONTROL_HZ
 HOVER_COMMAND = np.array([HOVER_THRUST, 0.0, 0.0, 0.0])
 
 
+def _check_vector(value, size: int, what: str) -> np.ndarray:
+    v = np.asarray(value, dtype=np.float64)
+    if v.shape != (size,):
+        raise ValueError(f"{what} must have shape ({size},), got {v.shape}")
+    if not np.all(np.isfinite(v)):
+        raise ValueError(f"{what} contains NaN or inf: {v}")
+    return v
+
+
 def _check_state(state, what: str = "state") -> np.ndarray:
-    s = np.asarray(state, dtype=np.float64)
-    if s.shape != (STATE_DIM,):
-        raise ValueError(f"{what} must have shape ({STATE_DIM},), got {s.shape}")
-    if not np.all(np.isfinite(s)):
-        raise ValueError(f"{what} contains NaN or inf: {s}")
-    return s
+    return _check_vector(state, STATE_DIM, what)
 
 
 def _check_command(command, what: str = "prev_command") -> np.ndarray:
-    c = np.asarray(command, dtype=np.float64)
-    if c.shape != (INPUT_DIM,):
-        raise ValueError(f"{what} must have shape ({INPUT_DIM},), got {c.shape}")
-    if not np.all(np.isfinite(c)):
-        raise ValueError(f"{what} contains NaN or inf: {c}")
-    return c
+    return _check_vector(command, INPUT_DIM, what)
 
 
 def _start_frame(state0: np.ndarray) -> np.ndarray:

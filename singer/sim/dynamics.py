@@ -144,22 +144,21 @@ def _saturate_core(u):
     return out
 
 
+def _as_vector(v, size: int, what: str) -> np.ndarray:
+    v = np.asarray(v, dtype=np.float64)
+    if v.shape != (size,):
+        raise ValueError(f"{what} must have shape ({size},), got {v.shape}")
+    if not _all_finite(v):
+        raise ValueError(f"{what} contains non-finite values: {v}")
+    return v
+
+
 def _as_state(x) -> np.ndarray:
-    x = np.asarray(x, dtype=np.float64)
-    if x.shape != (frames.STATE_DIM,):
-        raise ValueError(f"state must have shape (10,), got {x.shape}")
-    if not _all_finite(x):
-        raise ValueError(f"state contains non-finite values: {x}")
-    return x
+    return _as_vector(x, frames.STATE_DIM, "state")
 
 
 def _as_input(u) -> np.ndarray:
-    u = np.asarray(u, dtype=np.float64)
-    if u.shape != (frames.INPUT_DIM,):
-        raise ValueError(f"command must have shape (4,), got {u.shape}")
-    if not _all_finite(u):
-        raise ValueError(f"command contains non-finite values: {u}")
-    return u
+    return _as_vector(u, frames.INPUT_DIM, "command")
 
 
 def derivative(x, u, params: QuadParams = QuadParams()) -> np.ndarray:

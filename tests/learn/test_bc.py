@@ -13,15 +13,6 @@ from singer.policy.svnet import SVNet, SVNetConfig
 SIZE = (24, 18)
 
 
-@pytest.fixture(autouse=True)
-def one_thread():
-    # Results are reproducible per thread count; one thread also avoids spin-waits under load.
-    previous = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(previous)
-
-
 @pytest.fixture(scope="module")
 def data(tmp_path_factory):
     sp, hp = write_synthetic_dataset(tmp_path_factory.mktemp("bc"), n_branches=10, steps_per_branch=16,

@@ -11,15 +11,6 @@ from singer.policy.svnet import SVNet, SVNetConfig
 SIZE = (24, 18)
 
 
-@pytest.fixture(autouse=True)
-def one_thread():
-    # Results are reproducible per thread count; one thread also avoids spin-waits under load.
-    previous = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(previous)
-
-
 def _round(r, success, collision):
     return {"round": r, "val_success": success, "val_collision": collision}
 

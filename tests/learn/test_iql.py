@@ -6,15 +6,6 @@ from torch import nn
 from singer.learn.iql import IQLConfig, expectile_loss, train_iql
 
 
-@pytest.fixture(autouse=True)
-def one_thread():
-    # Tiny networks: one thread avoids spin-waiting on a loaded machine.
-    previous = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(previous)
-
-
 def test_expectile_loss_hand_computed():
     diff = torch.tensor([2.0, -1.0, 0.5, -3.0])
     # 0.9 * 4 + 0.1 * 1 + 0.9 * 0.25 + 0.1 * 9 = 3.6 + 0.1 + 0.225 + 0.9 = 4.825; mean over 4

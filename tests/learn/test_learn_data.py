@@ -9,15 +9,6 @@ from singer.learn.synthetic import write_synthetic_dataset
 SIZE = (24, 18)
 
 
-@pytest.fixture(autouse=True)
-def one_thread():
-    # Results are reproducible per thread count; one thread also avoids spin-waits under load.
-    previous = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(previous)
-
-
 @pytest.fixture(scope="module")
 def dataset(tmp_path_factory):
     d = tmp_path_factory.mktemp("synthetic")
