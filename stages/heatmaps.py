@@ -33,7 +33,10 @@ def heatmap_rows(backend, renderer, rgb: np.ndarray, states: np.ndarray, queries
 def run(ctx):
     import pyarrow as pa
     import pyarrow.parquet as pq
+    import torch
 
+    # One thread: the same split of float reductions as the rollout workers' heatmaps.
+    torch.set_num_threads(1)
     kind = str(ctx.cfg.perception.backend)
     width, height = int(ctx.cfg.camera.width), int(ctx.cfg.camera.height)
     pp = perception_paths(ctx, kind)

@@ -17,12 +17,9 @@ from stages.common import load_expert, load_field, load_heatmap_backend, load_re
 
 @functools.lru_cache(maxsize=8)
 def load_policy_runtime(weights: str, config: str):
-    import torch
-
     from singer.policy.io import load_policy
     from singer.policy.runtime import PolicyRuntime
 
-    torch.set_num_threads(1)
     return PolicyRuntime(load_policy(Path(weights), Path(config)))
 
 
@@ -40,6 +37,19 @@ def start_state(job: dict) -> tuple[np.ndarray, float, float]:
 
 
 def policy_episode(job: dict) -> dict:
+    """One episode on one torch thread, whichever process runs it: float reductions then
+    split the same way inline, in a process pool and on Ray, so results match bit for bit."""
+    import torch
+
+    previous = torch.get_num_threads()
+    torch.set_num_threads(1)
+    try:
+        return _policy_episode(job)
+    finally:
+        torch.set_num_threads(previous)
+
+
+def _policy_episode(job: dict) -> dict:
     from singer.expert.reference import Reference
     from singer.learn.rollout import fly_policy
     from singer.sim.camera import Camera
