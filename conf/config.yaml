@@ -88,6 +88,7 @@ iql:
   lr: 3.0e-4
 
 evaluate:
+  queries: null              # a list of target queries to evaluate; null = every target of the scene
   seen_per_object: 50
   unseen_per_object: 11
   mcap_episodes: 6

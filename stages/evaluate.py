@@ -21,7 +21,7 @@ IQL = ["iql@full", "iql@head"]
 
 
 def episode_jobs(base: dict, refs: dict, seen_per_object: int, launches: dict, hard: list, seed: int,
-                 regimes=("seen", "unseen", "hard")) -> list[dict]:
+                 regimes=("seen", "unseen", "hard"), queries=None) -> list[dict]:
     jobs = []
     if "seen" in regimes:
         by_target: dict[int, list[int]] = {}
@@ -38,7 +38,7 @@ def episode_jobs(base: dict, refs: dict, seen_per_object: int, launches: dict, h
         for k, h in enumerate(hard):
             b = int(h["branch_id"])
             jobs.append(_job(base, refs["train"][b], b, "hard", list(h["identity"]), k))
-    return jobs
+    return [j for j in jobs if queries is None or j["query"] in queries]
 
 
 def _job(base, ref_entry, branch_id, regime, identity, k):
@@ -65,6 +65,13 @@ def run(ctx):
             per_target.setdefault(refs["unseen"][b][0], []).append(b)
         launches = {b for bs in per_target.values() for b in bs[: int(cfg.unseen_per_object)]}
     hard = json.loads(ctx.input("failures.hard").read_text())
+    queries = None
+    if cfg.get("queries"):
+        # Only these objects; an unknown query is bad input (exit 2), not an empty table.
+        from stages.common import load_scene
+
+        scene = load_scene(paths["ply"], paths["meta"])
+        queries = {scene.target(str(q)).query for q in cfg.queries}
     learned = str(ctx.cfg.perception.eval_backend)
     perception = {learned: perception_paths(ctx, learned)}
 
@@ -80,7 +87,7 @@ def run(ctx):
 
     def fly(name, backend, regimes):
         base = job_base(ctx, paths, perception[backend], image_size, policy_paths(name))
-        jobs = episode_jobs(base, refs, int(cfg.seen_per_object), launches, hard, ctx.seed, regimes)
+        jobs = episode_jobs(base, refs, int(cfg.seen_per_object), launches, hard, ctx.seed, regimes, queries)
         for i, job in enumerate(jobs):
             job["keep_images"] = len(logged) + i < int(cfg.mcap_episodes) and name == "dagger@centroid"
         results = ctx.map(policy_episode, jobs, desc=f"evaluate {name} ({backend})")

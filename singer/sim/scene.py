@@ -17,6 +17,12 @@ import numpy as np
 SH_C0 = 0.28209479177387814
 
 
+class UnknownQueryError(ValueError):
+    """A text query that names none of the scene's targets (bad input: exit code 2)."""
+
+    exit_code = 2
+
+
 @dataclass
 class Target:
     """A target object the drone can be asked to fly to."""
@@ -58,4 +64,4 @@ class Scene:
             if t.query == query:
                 return t
         known = ", ".join(repr(t.query) for t in self.targets)
-        raise KeyError(f"unknown query {query!r}; this scene's targets are {known}")
+        raise UnknownQueryError(f"unknown query {query!r}; this scene's targets are {known}")
