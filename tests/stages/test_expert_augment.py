@@ -3,36 +3,9 @@ is deterministic for a seed and independent of the number of workers."""
 
 import hashlib
 import json
-import os
-import shutil
-import subprocess
-import sys
 from pathlib import Path
 
-import pytest
-
-ROOT = Path(__file__).resolve().parents[2]
-
-
-def run_project(project: Path, store: Path, *args: str) -> subprocess.CompletedProcess:
-    env = {**os.environ, "SINGER_STORE": str(store)}
-    proc = subprocess.run([sys.executable, "-m", "singer", "--project", str(project), *args], cwd=project, env=env,
-                          capture_output=True, text=True, timeout=900)
-    assert proc.returncode == 0, proc.stderr[-4000:]
-    return proc
-
-
-@pytest.fixture(scope="module")
-def project(tmp_path_factory):
-    root = tmp_path_factory.mktemp("project")
-    for name in ("pipeline.yaml", "conf", "stages"):
-        src = ROOT / name
-        if src.is_dir():
-            shutil.copytree(src, root / name, ignore=shutil.ignore_patterns("__pycache__"))
-        else:
-            shutil.copy(src, root / name)
-    os.symlink(ROOT / "singer", root / "singer")
-    return root
+from conftest_stages import run_project
 
 
 def samples_digest(project: Path, store: Path, workers: int) -> tuple[str, dict]:
