@@ -20,12 +20,25 @@ from stages.common import perception_paths, world_paths, write_table
 from stages.rollouts import job_base, policy_episode
 
 
+def interleaved_branches(refs: dict) -> list[int]:
+    """Branch ids alternating over targets (first branch of each target, then the second...),
+    so any prefix of the list covers every object evenly."""
+    by_target: dict[int, list[int]] = {}
+    for b in sorted(refs):
+        by_target.setdefault(refs[b][0], []).append(b)
+    lists = [by_target[t] for t in sorted(by_target)]
+    return [lst[k] for k in range(max(map(len, lists))) for lst in lists if k < len(lst)]
+
+
 def rollout_jobs(base: dict, refs: dict, count: int, tag: str, seed: int, round_index: int, label: bool) -> list[dict]:
-    """`count` rollouts cycling over the branches; identity (seed, tag, round, i) drives each."""
-    branches = sorted(refs)
+    """`count` rollouts over the branches, interleaved across objects and continuing where
+    the previous round stopped (so rounds together visit every branch); identity
+    (seed, tag, round, i) drives each rollout's start and dynamics."""
+    branches = interleaved_branches(refs)
+    offset = round_index * count
     jobs = []
     for i in range(count):
-        b = branches[i % len(branches)]
+        b = branches[(offset + i) % len(branches)]
         tid, query, ref = refs[b]
         jobs.append({**base, "branch_id": b, "target_id": tid, "query": query, "ref_t": ref.t, "ref_x": ref.x,
                      "ref_u": ref.u, "identity": [seed, tag, round_index, i], "label": label, "keep_images": label,

@@ -7,7 +7,7 @@ augment: {reps: 4}
 # At this scale the paper's lr (1e-4 for BC, 2e-5 for DAgger) barely moves SV-Net off the mean command in
 # the epochs a CPU affords; ten times both keeps the paper's BC:DAgger ratio.
 bc: {epochs: 10, history_epochs: 4, lr: 1.0e-3}
-dagger: {rounds: 5, epochs: 10, rollouts_per_round: 16, val_rollouts: 9, lr: 2.0e-4}
+dagger: {rounds: 5, epochs: 10, rollouts_per_round: 16, val_rollouts: 12, lr: 2.0e-4}
 failures: {max_hard: 8}
 iql: {steps_full: 3000, steps_head: 1000}
 evaluate: {seen_per_object: 8, unseen_per_object: 4}
