@@ -32,9 +32,13 @@ def make_writable_tree(root: Path) -> None:
     for dirpath, dirnames, filenames in os.walk(root):
         os.chmod(dirpath, 0o755)
         for name in filenames:
+            path = os.path.join(dirpath, name)
+            # A link's own mode cannot be set on Linux, and its target is not ours to change.
+            if os.path.islink(path):
+                continue
             try:
-                os.chmod(os.path.join(dirpath, name), 0o644, follow_symlinks=False)
-            except (OSError, NotImplementedError):
+                os.chmod(path, 0o644)
+            except OSError:
                 pass
 
 
