@@ -66,3 +66,18 @@ def singer():
 @pytest.fixture
 def run_statuses():
     return _run_statuses
+
+
+@pytest.fixture(scope="module")
+def project_copy(tmp_path_factory) -> Path:
+    """A copy of this repository's own pipeline (pipeline.yaml, conf/, stages/) with its
+    singer/ linked in, so a test runs the real pipeline without touching the checkout."""
+    root = tmp_path_factory.mktemp("project")
+    for name in ("pipeline.yaml", "conf", "stages"):
+        src = REPO / name
+        if src.is_dir():
+            shutil.copytree(src, root / name, ignore=shutil.ignore_patterns("__pycache__"))
+        else:
+            shutil.copy(src, root / name)
+    os.symlink(REPO / "singer", root / "singer")
+    return root

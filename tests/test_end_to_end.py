@@ -2,14 +2,11 @@
 
 import json
 import os
-import shutil
 import subprocess
 import sys
 from pathlib import Path
 
 import pytest
-
-ROOT = Path(__file__).resolve().parents[1]
 
 
 def singer(project: Path, *args: str, check: bool = True) -> subprocess.CompletedProcess:
@@ -22,16 +19,8 @@ def singer(project: Path, *args: str, check: bool = True) -> subprocess.Complete
 
 
 @pytest.fixture(scope="module")
-def tiny_run(tmp_path_factory):
-    project = tmp_path_factory.mktemp("project")
-    for name in ("pipeline.yaml", "conf", "stages"):
-        src = ROOT / name
-        if src.is_dir():
-            shutil.copytree(src, project / name, ignore=shutil.ignore_patterns("__pycache__"))
-        else:
-            shutil.copy(src, project / name)
-    # The pipeline's code: entries name library folders relative to the project.
-    os.symlink(ROOT / "singer", project / "singer")
+def tiny_run(project_copy):
+    project = project_copy
     first = singer(project, "run", "profile=tiny", "--json")
     return project, json.loads(first.stdout)
 

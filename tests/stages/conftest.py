@@ -1,7 +1,5 @@
-"""Fixtures for stage tests: a copy of the project (its singer/ linked) and a CLI runner."""
+"""Stage tests run the repository's pipeline copied by the shared `project_copy` fixture."""
 
-import os
-import shutil
 import sys
 from pathlib import Path
 
@@ -10,17 +8,7 @@ import pytest
 # pytest's importlib mode puts no test folder on sys.path; the helpers module sits here.
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
-from conftest_stages import ROOT  # noqa: E402
-
 
 @pytest.fixture(scope="module")
-def project(tmp_path_factory):
-    root = tmp_path_factory.mktemp("project")
-    for name in ("pipeline.yaml", "conf", "stages"):
-        src = ROOT / name
-        if src.is_dir():
-            shutil.copytree(src, root / name, ignore=shutil.ignore_patterns("__pycache__"))
-        else:
-            shutil.copy(src, root / name)
-    os.symlink(ROOT / "singer", root / "singer")
-    return root
+def project(project_copy):
+    return project_copy

@@ -5,8 +5,6 @@ import subprocess
 import sys
 from pathlib import Path
 
-ROOT = Path(__file__).resolve().parents[2]
-
 
 def singer_env(store: Path) -> dict:
     return {**os.environ, "SINGER_STORE": str(store)}
