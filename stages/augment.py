@@ -12,8 +12,8 @@ import json
 
 import numpy as np
 
-from stages.common import (chunks, fixed_list, load_expert, load_field, load_renderer, load_scene, read_table,
-                           rng_for, world_paths, write_table)
+from stages.common import (SampleRows, chunks, fixed_list, load_expert, load_field, load_renderer, load_scene,
+                           read_table, rng_for, world_paths)
 
 
 def references_by_branch(trajectories_path, split: str = "train") -> dict:
@@ -117,9 +117,7 @@ def run(ctx):
              "success_distance": float(sim.success_distance_m), "collision_radius": float(sim.collision_radius_m)}
             for b, (tid, q, ref) in sorted(refs.items()) for r in range(int(cfg["reps"]))]
 
-    columns = {k: [] for k in ("sample_id", "branch_id", "rep", "step", "t_s", "query", "target_id",
-                               "mass_factor", "thrust_factor", "rgb")}
-    arrays = {k: [] for k in ("state", "history", "expert_cmd")}
+    rows = SampleRows()
     outcomes: dict[str, int] = {}
     failures = 0
     for bi, batch in enumerate(chunks(jobs, int(cfg["batch"]))):
@@ -128,31 +126,14 @@ def run(ctx):
         meta = json.loads((step_dir / "meta.json").read_text())
         with np.load(step_dir / "arrays.npz", allow_pickle=False) as z:
             for i, (job, m) in enumerate(zip(batch, meta)):
-                n = len(z[f"{i}_times"])
                 outcomes[m["outcome"]] = outcomes.get(m["outcome"], 0) + 1
                 failures += m["failures"]
-                start = len(columns["sample_id"])
-                columns["sample_id"] += list(range(start, start + n))
-                columns["branch_id"] += [job["branch_id"]] * n
-                columns["rep"] += [job["rep"]] * n
-                columns["step"] += list(range(n))
-                columns["t_s"] += z[f"{i}_times"].tolist()
-                columns["query"] += [job["query"]] * n
-                columns["target_id"] += [job["target_id"]] * n
-                columns["mass_factor"] += [m["mass_factor"]] * n
-                columns["thrust_factor"] += [m["thrust_factor"]] * n
-                columns["rgb"] += [img.tobytes() for img in z[f"{i}_images"]]
-                arrays["state"].append(z[f"{i}_states"])
-                arrays["history"].append(z[f"{i}_history"])
-                arrays["expert_cmd"].append(z[f"{i}_commands"])
-    import pyarrow as pa
-
-    out = dict(columns)
-    out["mass_factor"] = pa.array(out["mass_factor"], pa.float32())
-    out["thrust_factor"] = pa.array(out["thrust_factor"], pa.float32())
-    for name, parts in arrays.items():
-        out[name] = np.concatenate(parts).astype(np.float32)
-    n = write_table(ctx.output("samples"), out)
+                rows.add_rollout(branch_id=job["branch_id"], rep=job["rep"], query=job["query"],
+                                 target_id=job["target_id"], times=z[f"{i}_times"], states=z[f"{i}_states"],
+                                 history=z[f"{i}_history"], expert_cmd=z[f"{i}_commands"],
+                                 mass_factor=m["mass_factor"], thrust_factor=m["thrust_factor"],
+                                 images=z[f"{i}_images"])
+    n = rows.write(ctx.output("samples"))
     ctx.summary.update(rollouts=len(jobs), samples=n, outcomes=outcomes, mpc_solve_failures=failures,
                        image_size=[width, height])
     ctx.log.info("augment: %d rollouts (%s), %d samples at %dx%d", len(jobs), outcomes, n, width, height)

@@ -127,3 +127,73 @@ def perception_paths(ctx, kind: str) -> dict:
             "seg_config": str(ctx.input("perception_train.config")),
             "clipseg_path": str(clip) if clip else None,
             "embeddings": str(ctx.input("perception_train.embeddings"))}
+
+
+class SampleRows:
+    """Rows of the samples.parquet schema (docs/data-formats.md), one rollout at a time.
+
+    augment and DAgger's aggregation both write through it, so the tables BC and DAgger
+    stream together cannot drift apart.
+    """
+
+    def __init__(self, first_id: int = 0):
+        self.next_id = first_id
+        self.columns = {k: [] for k in ("sample_id", "branch_id", "rep", "step", "t_s", "query", "target_id",
+                                        "mass_factor", "thrust_factor", "rgb")}
+        self.arrays = {k: [] for k in ("state", "history", "expert_cmd")}
+
+    def add_rollout(self, *, branch_id: int, rep: int, query: str, target_id: int, times, states, history,
+                    expert_cmd, mass_factor: float, thrust_factor: float, images) -> list[int]:
+        n = len(times)
+        ids = list(range(self.next_id, self.next_id + n))
+        self.next_id += n
+        c = self.columns
+        c["sample_id"] += ids
+        c["branch_id"] += [int(branch_id)] * n
+        c["rep"] += [int(rep)] * n
+        c["step"] += list(range(n))
+        c["t_s"] += [float(t) for t in times]
+        c["query"] += [query] * n
+        c["target_id"] += [int(target_id)] * n
+        c["mass_factor"] += [float(mass_factor)] * n
+        c["thrust_factor"] += [float(thrust_factor)] * n
+        c["rgb"] += [img.tobytes() for img in images]
+        self.arrays["state"].append(np.asarray(states))
+        self.arrays["history"].append(np.asarray(history))
+        self.arrays["expert_cmd"].append(np.asarray(expert_cmd))
+        return ids
+
+    def write(self, path: Path) -> int:
+        import pyarrow as pa
+
+        out = dict(self.columns)
+        for name in ("mass_factor", "thrust_factor"):
+            out[name] = pa.array(out[name], pa.float32())
+        for name, parts in self.arrays.items():
+            out[name] = np.concatenate(parts).astype(np.float32)
+        return write_table(path, out)
+
+
+class HeatmapRows:
+    """Rows of the heatmaps.parquet schema, row-aligned with a samples table."""
+
+    FEATURES = ("bearing", "elevation", "size", "confidence")
+
+    def __init__(self):
+        self.columns = {k: [] for k in ("sample_id", "heatmap", "heatmap_turbo", *self.FEATURES)}
+
+    def add(self, sample_ids, heatmaps_uint8, heatmaps_turbo, features) -> None:
+        self.columns["sample_id"] += [int(i) for i in sample_ids]
+        self.columns["heatmap"] += [m.tobytes() for m in heatmaps_uint8]
+        self.columns["heatmap_turbo"] += [m.tobytes() for m in heatmaps_turbo]
+        features = np.asarray(features)
+        for j, name in enumerate(self.FEATURES):
+            self.columns[name] += features[:, j].tolist()
+
+    def write(self, path: Path) -> int:
+        import pyarrow as pa
+
+        out = dict(self.columns)
+        for name in self.FEATURES:
+            out[name] = pa.array(out[name], pa.float32())
+        return write_table(path, out)

@@ -16,7 +16,7 @@ import numpy as np
 
 from stages.augment import references_by_branch
 from stages.bc import streams
-from stages.common import perception_paths, world_paths, write_table
+from stages.common import HeatmapRows, SampleRows, perception_paths, world_paths, write_table
 from stages.rollouts import job_base, policy_episode
 
 
@@ -53,44 +53,17 @@ def outcome_rates(results: list[dict]) -> tuple[float, float]:
 
 def write_round_data(out_dir, results: list[dict], jobs: list[dict], first_id: int) -> int:
     """The round's relabeled states as samples + heatmaps tables (the augment/heatmaps schema)."""
-    import pyarrow as pa
-
-    s = {k: [] for k in ("sample_id", "branch_id", "rep", "step", "t_s", "query", "target_id", "mass_factor",
-                         "thrust_factor", "rgb")}
-    h = {k: [] for k in ("sample_id", "heatmap", "heatmap_turbo", "bearing", "elevation", "size", "confidence")}
-    arrays = {"state": [], "history": [], "expert_cmd": []}
-    next_id = first_id
+    samples, heatmaps = SampleRows(first_id), HeatmapRows()
     for job, res in zip(jobs, results):
-        n = len(res["times"])
-        ids = list(range(next_id, next_id + n))
-        next_id += n
-        s["sample_id"] += ids
-        s["branch_id"] += [job["branch_id"]] * n
-        s["rep"] += [-1 - job["identity"][3]] * n   # negative reps mark DAgger rollouts
-        s["step"] += list(range(n))
-        s["t_s"] += res["times"].tolist()
-        s["query"] += [job["query"]] * n
-        s["target_id"] += [job["target_id"]] * n
-        s["mass_factor"] += [float(res["mass_factor"])] * n
-        s["thrust_factor"] += [float(res["thrust_factor"])] * n
-        s["rgb"] += [img.tobytes() for img in res["rgb"]]
-        arrays["state"].append(res["states"])
-        arrays["history"].append(res["history"])
-        arrays["expert_cmd"].append(res["expert_cmds"])
-        h["sample_id"] += ids
-        h["heatmap"] += [m.tobytes() for m in res["heatmap"]]
-        h["heatmap_turbo"] += [m.tobytes() for m in res["heatmap_turbo"]]
-        for j, name in enumerate(("bearing", "elevation", "size", "confidence")):
-            h[name] += res["centroid"][:, j].tolist()
-    for name in ("mass_factor", "thrust_factor"):
-        s[name] = pa.array(s[name], pa.float32())
-    for name in ("bearing", "elevation", "size", "confidence"):
-        h[name] = pa.array(h[name], pa.float32())
-    for name, parts in arrays.items():
-        s[name] = np.concatenate(parts).astype(np.float32)
-    write_table(out_dir / "samples.parquet", s)
-    write_table(out_dir / "heatmaps.parquet", h)
-    return next_id - first_id
+        ids = samples.add_rollout(branch_id=job["branch_id"], rep=-1 - job["identity"][3],  # negative: DAgger
+                                  query=job["query"], target_id=job["target_id"], times=res["times"],
+                                  states=res["states"], history=res["history"], expert_cmd=res["expert_cmds"],
+                                  mass_factor=res["mass_factor"], thrust_factor=res["thrust_factor"],
+                                  images=res["rgb"])
+        heatmaps.add(ids, res["heatmap"], res["heatmap_turbo"], res["centroid"])
+    samples.write(out_dir / "samples.parquet")
+    heatmaps.write(out_dir / "heatmaps.parquet")
+    return samples.next_id - first_id
 
 
 def run(ctx):

@@ -59,11 +59,10 @@ def run(ctx):
 
     launches = {int(b) for b in pq.read_table(ctx.input("expert.launches")).column("launch_id").to_pylist()}
     launches &= set(refs["unseen"])
-    if int(cfg.unseen_per_object) >= 0:
-        per_target: dict[int, list[int]] = {}
-        for b in sorted(launches):
-            per_target.setdefault(refs["unseen"][b][0], []).append(b)
-        launches = {b for bs in per_target.values() for b in bs[: int(cfg.unseen_per_object)]}
+    per_target: dict[int, list[int]] = {}
+    for b in sorted(launches):
+        per_target.setdefault(refs["unseen"][b][0], []).append(b)
+    launches = {b for bs in per_target.values() for b in bs[: int(cfg.unseen_per_object)]}
     hard = json.loads(ctx.input("failures.hard").read_text())
     queries = None
     if cfg.get("queries"):

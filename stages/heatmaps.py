@@ -9,7 +9,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from stages.common import fixed_list, load_heatmap_backend, load_renderer, perception_paths, write_table
+from stages.common import HeatmapRows, fixed_list, load_heatmap_backend, load_renderer, perception_paths
 
 
 def heatmap_rows(backend, renderer, rgb: np.ndarray, states: np.ndarray, queries: list[str]):
@@ -44,7 +44,7 @@ def run(ctx):
     renderer = load_renderer(pp["ply"], pp["meta"], width, height)
     source = pq.ParquetFile(ctx.input("augment.samples"))
     total = source.metadata.num_rows
-    out = {k: [] for k in ("sample_id", "heatmap", "heatmap_turbo", "bearing", "elevation", "size", "confidence")}
+    rows = HeatmapRows()
     batches = source.iter_batches(batch_size=256, columns=["sample_id", "rgb", "state", "query"])
     done = 0
     for batch in ctx.progress(batches, total=(total + 255) // 256, desc="heatmaps"):
@@ -52,14 +52,8 @@ def run(ctx):
         rgb = np.stack([np.frombuffer(b, np.uint8) for b in table.column("rgb").to_pylist()]).reshape(-1, height, width, 3)
         states = fixed_list(table, "state")
         raw, colored, feats = heatmap_rows(backend, renderer, rgb, states, table.column("query").to_pylist())
-        out["sample_id"] += table.column("sample_id").to_pylist()
-        out["heatmap"] += [r.tobytes() for r in raw]
-        out["heatmap_turbo"] += [c.tobytes() for c in colored]
-        for j, name in enumerate(("bearing", "elevation", "size", "confidence")):
-            out[name] += feats[:, j].tolist()
+        rows.add(table.column("sample_id").to_pylist(), raw, colored, feats)
         done += len(rgb)
-    for name in ("bearing", "elevation", "size", "confidence"):
-        out[name] = pa.array(out[name], pa.float32())
-    write_table(ctx.output("heatmaps"), out)
-    conf = np.asarray(out["confidence"].to_numpy())
+    rows.write(ctx.output("heatmaps"))
+    conf = np.asarray(rows.columns["confidence"])
     ctx.summary.update(backend=kind, samples=done, mean_confidence=float(conf.mean()) if done else 0.0)

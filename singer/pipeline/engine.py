@@ -223,6 +223,19 @@ class Assessment:
     record: dict | None  # the complete record for `key`, when fresh
 
 
+def _mapping_changes(kind: str, new: dict, old: dict, *, show_values: bool) -> list[str]:
+    """Reasons for each key added, removed or changed between two flat mappings."""
+    reasons = []
+    for path in sorted(set(new) | set(old)):
+        if path not in old:
+            reasons.append(f"{kind} {path} added" + (f": {_short(new[path])}" if show_values else ""))
+        elif path not in new:
+            reasons.append(f"{kind} {path} removed" + (f" (was {_short(old[path])})" if show_values else ""))
+        elif new[path] != old[path]:
+            reasons.append(f"{kind} {path} changed" + (f": {_short(old[path])} -> {_short(new[path])}" if show_values else ""))
+    return reasons
+
+
 def _flatten(value: Any, prefix: str = "") -> dict[str, Any]:
     if isinstance(value, dict) and value:
         out: dict[str, Any] = {}
@@ -246,22 +259,9 @@ def diff_reasons(material: dict, previous: dict, unknown_inputs: dict[str, str])
         reasons.append(f"outputs changed: {_short(previous.get('outs'))} -> {_short(material['outs'])}")
     if material["seed"] != previous.get("seed"):
         reasons.append(f"seed changed: {previous.get('seed')} -> {material['seed']}")
-    new_p, old_p = _flatten(material["params"]), _flatten(previous.get("params") or {})
-    for path in sorted(set(new_p) | set(old_p)):
-        if path not in old_p:
-            reasons.append(f"param {path} added: {_short(new_p[path])}")
-        elif path not in new_p:
-            reasons.append(f"param {path} removed (was {_short(old_p[path])})")
-        elif new_p[path] != old_p[path]:
-            reasons.append(f"param {path} changed: {_short(old_p[path])} -> {_short(new_p[path])}")
-    new_c, old_c = material["code"], previous.get("code") or {}
-    for path in sorted(set(new_c) | set(old_c)):
-        if path not in old_c:
-            reasons.append(f"code {path} added")
-        elif path not in new_c:
-            reasons.append(f"code {path} removed")
-        elif new_c[path] != old_c[path]:
-            reasons.append(f"code {path} changed")
+    reasons += _mapping_changes("param", _flatten(material["params"]), _flatten(previous.get("params") or {}),
+                                show_values=True)
+    reasons += _mapping_changes("code", material["code"], previous.get("code") or {}, show_values=False)
     old_inputs = {dep: v.get("hash") for dep, v in (previous.get("inputs") or {}).items()}
     for dep, hash_ in material["inputs"].items():
         if dep in unknown_inputs:
