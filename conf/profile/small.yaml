@@ -2,7 +2,7 @@
 # The default `make run`: the whole paper pipeline on a 2-core CPU in minutes.
 profile_name: small
 camera: {width: 64, height: 36}
-expert: {nbranches: 8, unseen_per_object: 4, rrt_iterations: 3000}
+expert: {nbranches: 12, unseen_per_object: 4, rrt_iterations: 3000}
 augment: {reps: 4}
 # At this scale the paper's lr (1e-4 for BC, 2e-5 for DAgger) barely moves SV-Net off the mean command in
 # the epochs a CPU affords; ten times both keeps the paper's BC:DAgger ratio.

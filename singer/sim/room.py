@@ -13,24 +13,27 @@ z = 3; x east, y north; flyable bounds [0.3, 7.7] x [0.3, 5.7] x [0.3, 2.7]):
     y=6 +---------------------[green clock, N wall x=4.8 z=1.7]---------+
         | boxes (1.05, 5.0)        table (3.7, 5.1) + spray bottle         |
         |                                               pillar (5.9, 4.1)  |
-        | shelf A x 0.3-2.5, y 2.8-3.2                 unseen x 6.5-7.3    |
-        |                                                     y 2.9-3.5    |
-        | seen x 0.8-2.0                        shelf B x 5.6-7.7, y 1.8-2.2
-        |      y 0.8-2.0         ladder (4.0, 1.2)     leafblower (6.9, 1.0) |
-        |          cardboard box (2.8, 0.45)      on a 0.6 m bench, tube -y|
+        | shelf A x 0.3-1.6, y 2.8-3.2                                     |
+        |                  seen x 2.9-4.1, y 2.2-2.9                       |
+        |                                           shelf B x 5.6-7.7, y 1.8-2.2
+        |          unseen x 2.1-3.1     ladder (4.0, 1.2)  leafblower (6.9, 1.0) |
+        |                 y 0.95-1.55                     on a 0.6 m bench, tube -y|
+        |          cardboard box (2.8, 0.45)                               |
     y=0 +---------------------[red clock, S wall x=5.6 z=1.7]-----------+
        x=0                                                              x=8
 
-Shelf A (1.9 m tall) blocks every straight flight from the seen start to the boxes' goal
-circle, the ladder (1.86 m) those from the seen start to the leafblower's, and shelf B
-(1.8 m) those from the unseen start to the leafblower's; the gaps around them are >= 1.2 m
-(ladder to shelf B 1.3 m, pillar to table 1.35 m, pillar to shelf B 1.65 m). Goal circles
-(r1: clock 2.0, leafblower 1.6, boxes 1.8; r2 0.45) have free arcs with a line of sight to
-the target at 1.0-1.3 m (the clock's south side, the leafblower's west side, the boxes' east
-side); at those altitudes each centroid lies within 20 deg of the horizon (the camera's
-vertical half field of view is ~21 deg), which is why the leafblower sits on a bench and the
-boxes are stacked 1.65 m high. Centroids: clock (4.80, 5.96, 1.70), leafblower (6.90, 0.96,
-0.81), boxes (1.06, 5.01, 0.68).
+The policy sees the target only through its heatmap, so it cannot search for a hidden
+target: from the seen start every target is in sight. The obstacles still shape the
+flights: the ladder (1.86 m) and shelf B (1.8 m) flank the only corridor to the leafblower's
+goal circle, so no flight there is straight from either start; shelf A (1.9 m) and the
+table border the boxes' and the clock's approaches. The gaps are >= 1.2 m (ladder to shelf
+B 1.3 m, pillar to table 1.35 m, pillar to shelf B 1.65 m). Goal circles (r1: clock 1.6,
+leafblower 1.6, boxes 1.8; r2 0.45) have free arcs with a line of sight to the target at
+1.0-1.3 m (the clock's south side, the leafblower's west side, the boxes' east side); at
+those altitudes each centroid lies within 20 deg of the horizon (the camera's vertical half
+field of view is ~21 deg), which is why the leafblower sits on a bench and the boxes are
+stacked 1.65 m high. Centroids: clock (4.80, 5.96, 1.70), leafblower (6.90, 0.96, 0.81),
+boxes (1.06, 5.01, 0.68).
 
 Start regions: "seen" is where the expert's training branches start (the demonstrations and
 the seen-start evaluation protocol); "unseen" is a different part of the room, never used
@@ -49,8 +52,8 @@ ROOM_SIZE = np.array([8.0, 6.0, 3.0])
 # Flyable volume: 0.3 m inside the walls, floor and ceiling.
 ROOM_BOUNDS = np.array([[0.3, 0.3, 0.3], [7.7, 5.7, 2.7]])
 START_REGIONS = {
-    "seen": np.array([[0.8, 0.8, 0.8], [2.0, 2.0, 1.6]]),
-    "unseen": np.array([[6.5, 2.9, 0.8], [7.3, 3.5, 1.6]]),
+    "seen": np.array([[2.9, 2.2, 0.8], [4.1, 2.9, 1.6]]),
+    "unseen": np.array([[2.1, 0.95, 1.0], [3.1, 1.55, 1.5]]),
 }
 LABEL_NAMES = [
     "floor", "wall", "ceiling",
@@ -551,8 +554,8 @@ def build_room(seed: int = 0, *, density: float = 1.0) -> Scene:
 
     # Obstacles.
     _ladder(b, 4.0, 1.2, b.seed + 50)
-    _shelf(b, 0.3, 2.5, 3.2, -1, 1.9, b.seed + 60)   # shelf A, opens south toward the seen start
-    _shelf(b, 5.6, 7.7, 1.8, +1, 1.8, b.seed + 61)   # shelf B, opens north toward the unseen start
+    _shelf(b, 0.3, 1.6, 3.2, -1, 1.9, b.seed + 60)   # shelf A, opens south
+    _shelf(b, 5.6, 7.7, 1.8, +1, 1.8, b.seed + 61)   # shelf B, opens north
     _table(b, 3.7, 5.1, b.seed + 70)
     b.cylinder((5.9, 4.1, 0.0), (0, 0, 1), 0.25, sz, "pillar",
                lambda p: np.array([0.62, 0.6, 0.57]) * (0.8 + 0.4 * _fractal(p, 0.15, b.seed + 80))[:, None]

@@ -128,7 +128,7 @@ def test_start_regions_are_free(room, field):
         assert 0.8 <= box[0, 2] and box[1, 2] <= 1.6
 
 
-def test_targets_reachable_but_not_in_a_straight_line(room, field):
+def test_targets_reachable_in_sight_and_the_leafblower_behind_obstacles(room, field):
     z = 1.2
     xs = np.arange(room.bounds[0, 0], room.bounds[1, 0], 0.05)
     ys = np.arange(room.bounds[0, 1], room.bounds[1, 1], 0.05)
@@ -148,10 +148,23 @@ def test_targets_reachable_but_not_in_a_straight_line(room, field):
         for name, start in starts.items():
             assert component_of(start) in goal_components, f"{target.query} unreachable from {name}"
 
-    # The obstacles stand in the way: no usable goal is a straight flight from the start.
-    for start_name, query in (("seen", "boxes"), ("seen", "leafblower"), ("unseen", "leafblower")):
-        start, target = starts[start_name], room.target(query)
+    # A policy that sees only the target's heatmap cannot look for it: from the seen start
+    # every target must be in sight (no other Gaussian near the sight line).
+    opaque = room.opacities() > 0.3
+    rng = np.random.default_rng(0)
+    seen = room.start_regions["seen"]
+    eyes = rng.uniform(seen[0], seen[1], size=(60, 3))
+    for target in room.targets:
+        others = cKDTree(room.means[opaque & (room.labels != target.label_id)])
+        visible = [np.all(others.query(eye + np.linspace(0.0, 1.0, 50)[:, None] * (target.centroid - eye))[0] > 0.05)
+                   for eye in eyes]
+        assert np.mean(visible) >= 0.9, f"{target.query} in sight from only {np.mean(visible):.0%} of the seen start"
+
+    # Obstacles still stand in the way: no usable leafblower goal is a straight flight with
+    # the planner's clearance from either start (the ladder and shelf B flank its corridor).
+    for start_name in ("seen", "unseen"):
+        start, target = starts[start_name], room.target("leafblower")
         goals = [g for g in _goal_points(target, start[2]) if field.in_bounds(g) and field.clearance_at(*g) >= target.r2]
         assert goals
         for goal in goals:
-            assert not field.segment_clear(start, goal, 0.15, 0.05), f"{start_name} -> {query} is a straight line"
+            assert not field.segment_clear(start, goal, 0.45, 0.05), f"{start_name} -> leafblower is a straight line"
