@@ -89,6 +89,7 @@ stages:
 
   report:
     run: stages.report:run
+    publish: reports/latest     # the engine copies the outputs here after every run, cached or not
     code: [stages/report.py, stages/common.py, singer/report]
     params: [report, camera]
     deps: [evaluate.episodes, dagger@plain.rounds, dagger@centroid.rounds,

@@ -1,7 +1,7 @@
 """report: the paper's tables and figures from this run, each naming the artifacts it used.
 
-Writes report.md and the PNG figures into the store and copies them to `reports/latest/`
-in the project, where a person opens them.
+Writes report.md and the PNG figures into the store; pipeline.yaml's `publish` has the engine
+copy them to `reports/latest/` after every run, cached or not, where a person opens them.
 """
 
 from __future__ import annotations
@@ -98,12 +98,7 @@ def run(ctx):
     text = build_report(episodes=episodes, rounds=rounds, curves=curves, sources=sources,
                         figures={name: ctx.output(name).name for name in FIGURES}, best_policy=best, notes=notes)
     ctx.output("report").write_text(text)
-    latest = ctx.project_dir / "reports" / "latest"
-    latest.mkdir(parents=True, exist_ok=True)
-    for name in ("report",) + FIGURES:
-        shutil.copyfile(ctx.output(name), latest / ctx.output(name).name)
-    ctx.summary.update(best_policy=best, episodes=len(episodes),
-                       report=str(latest / "report.md"))
+    ctx.summary.update(best_policy=best, episodes=len(episodes))
 
 
 def _fmt(value) -> str:

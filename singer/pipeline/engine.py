@@ -27,6 +27,7 @@ import logging
 import os
 import platform
 import re
+import shutil
 import socket
 import sys
 import time
@@ -433,6 +434,8 @@ class Runner:
             for name in order:
                 result = self._one(spec.stages[name], results, name in forced)
                 results[name] = result
+                if spec.stages[name].publish and result.status in ("ran", "cached"):
+                    self._publish(spec.stages[name], result)
                 line = f"{result.stage}  {result.status}  {result.seconds:.2f}s"
                 self.echo(line)
                 if result.error:
@@ -469,6 +472,16 @@ class Runner:
             return self._execute(stage, key, material, inputs, input_keys, t0)
         finally:
             lock.release()
+
+    def _publish(self, stage: Stage, result: StageResult) -> None:
+        """Copy the stage's outputs to its `publish` folder, so that folder always shows this
+        run's outputs, also when they came from the cache. Each file is replaced atomically."""
+        dest = self.project.root / stage.publish
+        dest.mkdir(parents=True, exist_ok=True)
+        for name, file_name in stage.outs.items():
+            partial = dest / f".{file_name}.{os.getpid()}.partial"
+            shutil.copyfile(self.store.object_path(result.outputs[name]), partial)
+            os.replace(partial, dest / file_name)
 
     def _cached(self, stage: Stage, key: str, record: dict, t0: float) -> StageResult:
         outputs = {n: o["hash"] for n, o in record["outputs"].items()}

@@ -13,6 +13,8 @@ Shape (keys other than these are an error, so a typo never silently disables som
         foreach:                    # optional variants: name -> {dotted.key: value} overrides
           small: {model.width: 8}   #   (Hydra override semantics: `+key` adds, groups work)
         desc: free text             # optional
+        publish: reports/latest     # optional: after every run that includes the stage, ran
+                                    # or cached, copy its outputs into this project folder
 
 A variant is addressed `NAME@VARIANT`, its outputs `NAME@VARIANT.OUT`.
 """
@@ -29,7 +31,7 @@ import yaml
 
 from singer.pipeline.errors import PipelineError
 
-STAGE_KEYS = {"run", "code", "params", "deps", "outs", "foreach", "desc"}
+STAGE_KEYS = {"run", "code", "params", "deps", "outs", "foreach", "desc", "publish"}
 TOP_KEYS = {"stages"}
 NAME_RE = re.compile(r"^[A-Za-z_][A-Za-z0-9_\-]*$")
 RUN_RE = re.compile(r"^[A-Za-z_][\w.]*:[A-Za-z_]\w*$")
@@ -86,6 +88,7 @@ class Stage:
     outs: dict[str, str]
     overrides: dict[str, Any] = field(default_factory=dict)
     desc: str | None = None
+    publish: str | None = None  # project-relative folder the outputs are copied to after a run
 
     @property
     def dep_stages(self) -> list[str]:
@@ -227,9 +230,20 @@ def load_spec(project: Path, check_imports: bool = True) -> PipelineSpec:
         desc = body.get("desc")
         if desc is not None and not isinstance(desc, str):
             raise _fail(base, "`desc` must be a string")
+        publish = body.get("publish")
+        if publish is not None:
+            if not isinstance(publish, str) or not publish.strip():
+                raise _fail(base, f"`publish` must be a folder path relative to the project, got {publish!r}")
+            rel = Path(publish)
+            if rel.is_absolute() or ".." in rel.parts:
+                raise _fail(base, f"`publish` must stay inside the project (relative, no '..'), got {publish!r}")
+            if variants is not None:
+                # Variants would overwrite each other's files in one folder.
+                raise _fail(base, "`publish` cannot be used with `foreach`")
         if check_imports:
             _check_run_target(project, base, run)
-        definitions[base] = dict(run=run, code=code, params=params, deps=deps, outs=outs, variants=variants, desc=desc)
+        definitions[base] = dict(run=run, code=code, params=params, deps=deps, outs=outs, variants=variants, desc=desc,
+                                 publish=publish)
 
     # Pass 2: expand variants, resolve deps.
     bases: dict[str, list[str]] = {}
@@ -259,6 +273,7 @@ def load_spec(project: Path, check_imports: bool = True) -> PipelineSpec:
                 outs=dict(d["outs"]),
                 overrides=dict(d["variants"][variant]) if variant else {},
                 desc=d["desc"],
+                publish=d["publish"],
             )
     order = _topological_order(expanded)
     return PipelineSpec(path=path, stages={n: expanded[n] for n in order}, bases=bases)

@@ -43,6 +43,20 @@ def test_param_change_reruns_exactly_the_dependents(toy, run_statuses):
     assert statuses["make_numbers"] == statuses["rounds"] == "cached"
 
 
+def test_publish_folder_shows_this_runs_outputs_even_when_cached(toy, run_statuses):
+    published = toy / "reports" / "square" / "squares.parquet"
+    run_statuses(toy)
+    first = published.read_bytes()
+    assert run_statuses(toy, "square.power=3")["square"] == "ran"
+    cubes = published.read_bytes()
+    assert cubes != first
+    # Back to the first config: every stage comes from the cache, and the folder follows.
+    assert run_statuses(toy)["square"] == "cached"
+    assert published.read_bytes() == first
+    assert published.stat().st_mode & 0o200  # a plain writable copy, not the read-only object
+    assert sorted(p.name for p in published.parent.iterdir()) == ["squares.parquet"]
+
+
 def test_status_names_the_changed_param(toy, run_statuses):
     run_statuses(toy)
     rows = {a.stage: a for a in assess(Project(toy, ["square.power=3"]))}

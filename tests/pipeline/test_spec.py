@@ -67,6 +67,22 @@ CASES = {
         "stages:\n  t:\n    foreach: {x: {numbers.count: 1}}\n    run: stages.toy:train\n    params: [model]\n    outs: {w: w.json}\n",
         ["'t@x'", "numbers.count", "outside the stage's params"],
     ),
+    "publish outside the project": (
+        "stages:\n  a:\n    run: stages.toy:make_numbers\n    publish: ../elsewhere\n    outs: {table: n.parquet}\n",
+        ["'a'", "`publish`", "inside the project"],
+    ),
+    "publish an absolute path": (
+        "stages:\n  a:\n    run: stages.toy:make_numbers\n    publish: /tmp/x\n    outs: {table: n.parquet}\n",
+        ["'a'", "`publish`", "relative"],
+    ),
+    "publish not a string": (
+        "stages:\n  a:\n    run: stages.toy:make_numbers\n    publish: [a, b]\n    outs: {table: n.parquet}\n",
+        ["'a'", "`publish` must be a folder path"],
+    ),
+    "publish with foreach": (
+        "stages:\n  t:\n    foreach: {x: {}, y: {}}\n    run: stages.toy:train\n    publish: out\n    outs: {w: w.json}\n",
+        ["'t'", "`publish` cannot be used with `foreach`"],
+    ),
     "not yaml": ("stages: [a, b\n", ["not valid YAML"]),
 }
 

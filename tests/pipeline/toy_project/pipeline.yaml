@@ -10,6 +10,7 @@ stages:
     run: stages.toy:square
     code: [stages/toy.py]
     params: [square]
+    publish: reports/square           # outputs copied here after every run, ran or cached
     deps: [make_numbers.table]        # other stages' outputs: stage.out
     outs: {table: squares.parquet}
   train:
