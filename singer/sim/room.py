@@ -24,9 +24,10 @@ z = 3; x east, y north; flyable bounds [0.3, 7.7] x [0.3, 5.7] x [0.3, 2.7]):
 
 The policy sees the target only through its heatmap, so it cannot search for a hidden
 target: from the seen start every target is in sight. The obstacles still shape the
-flights: the ladder (1.86 m) and shelf B (1.8 m) flank the only corridor to the leafblower's
+flights: the ladder (1.86 m) and shelf B (1.8 m) flank the corridor to the leafblower's
 goal circle, so no flight there is straight from either start; shelf A (1.9 m) and the
-table border the boxes' and the clock's approaches. The gaps are >= 1.2 m (ladder to shelf
+table border the boxes' and the clock's approaches. From the unseen start the ladder hides
+the leafblower from about 40 % of the region, which makes those launches the hardest. The gaps are >= 1.2 m (ladder to shelf
 B 1.3 m, pillar to table 1.35 m, pillar to shelf B 1.65 m). Goal circles (r1: clock 1.6,
 leafblower 1.6, boxes 1.8; r2 0.45) have free arcs with a line of sight to the target at
 1.0-1.3 m (the clock's south side, the leafblower's west side, the boxes' east side); at
