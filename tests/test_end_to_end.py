@@ -52,3 +52,15 @@ def test_rerun_is_cached_and_lineage_reaches_the_scene(tiny_run):
     assert [r["stage"] for r in again if r["status"] != "cached"] == []
     lineage = singer(project, "lineage", "report", "profile=tiny", "--json").stdout
     assert "scene" in lineage and "evaluate" in lineage
+
+
+def test_changing_bc_epochs_reruns_only_bc_and_what_depends_on_it(tiny_run):
+    project, _ = tiny_run
+    epochs = json.loads(singer(project, "show", "bc@plain", "profile=tiny", "--json").stdout)["summary"]["epochs"]
+    statuses = {r["stage"]: r["status"]
+                for r in json.loads(singer(project, "run", "profile=tiny", f"bc.epochs={epochs + 1}", "--json").stdout)}
+    rerun = {"bc@plain", "bc@centroid", "dagger@plain", "dagger@centroid", "failures", "iql@full", "iql@head",
+             "evaluate", "report"}
+    assert {s for s, v in statuses.items() if v == "ran"} <= rerun
+    assert {"bc@plain", "bc@centroid"} <= {s for s, v in statuses.items() if v == "ran"}
+    assert all(statuses[s] == "cached" for s in ("scene", "expert", "augment", "perception_train", "heatmaps"))
