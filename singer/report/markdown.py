@@ -80,6 +80,17 @@ def _key_cell(name: str, value: str) -> str:
 # Comparisons with the paper
 # ---------------------------------------------------------------------------------------
 
+def _oracle_share_text(gap: dict) -> str:
+    """The share of the learned backend's failures the oracle removes, or why there is none."""
+    share = gap["failure_share_removed"]
+    if share is None:
+        return ""
+    if gap["difference"] <= 0:
+        return ("; the oracle removes none of the failures: the policy was trained on other heatmaps, "
+                "so the oracle's are a distribution shift for it")
+    return f", i.e. the oracle removes {format_percent(share)} of the learned backend's failures"
+
+
 def _signed_points(delta: float) -> str:
     return f"{100 * delta:+.1f} pts"
 
@@ -419,9 +430,7 @@ def differences_from_paper(episodes, rounds=None, *, best_policy: str,
                          "attributes most remaining failures to perception, without a number): "
                          "not measured in this run.")
             continue
-        share = gap["failure_share_removed"]
-        share_text = (f", i.e. the oracle removes {format_percent(share)} of the learned backend's failures"
-                      if share is not None else "")
+        share_text = _oracle_share_text(gap)
         lines.append(
             f"Learned vs oracle heatmaps, {T.policy_label(best_policy)}, {regime} (the paper attributes most "
             f"remaining failures to perception, without a number): success "
@@ -531,14 +540,15 @@ def build_report(*, episodes, rounds, curves, sources: Mapping[str, str], figure
     for regime in ("seen", "unseen"):
         gap = T.perception_gap(rows, best_policy, regime, learned=perception)
         if gap is not None:
-            share = gap["failure_share_removed"]
             gaps.append(f"- {regime}: oracle minus learned success {_signed_points(gap['difference'])}"
-                        + (f"; share of failures removed {format_percent(share)}" if share is not None else ""))
+                        + _oracle_share_text(gap))
     sections.append(table_section(
         f"Learned vs oracle heatmaps for {T.policy_label(best_policy)}",
         f"The same policy flown with the learned segmenter's heatmaps and with the oracle "
-        f"(`{T.ORACLE_PERCEPTION}`) heatmaps rendered from the scene's labels; the difference "
-        "bounds how much of the remaining failure is perception.",
+        f"(`{T.ORACLE_PERCEPTION}`) heatmaps rendered from the scene's labels. Where the oracle does "
+        "better, the difference bounds how much of the remaining failure is perception; where it does "
+        "worse, its maps are a distribution shift for a policy trained on other heatmaps, and the check "
+        "says nothing about perception.",
         metrics_table(T.perception_table(rows, best_policy, learned=perception)), sources, ep,
         extra="\n".join(gaps)))
     sections.append(table_section(

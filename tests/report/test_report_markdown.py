@@ -147,3 +147,18 @@ def test_formatting_helpers():
                          ["episodes"]) == {"evaluate.episodes": "1"}
     doc = M.render_report("T", [M.Section("A", "body a"), M.Section("B", "body b")], intro="hi")
     assert doc == "# T\n\nhi\n\n## A\n\nbody a\n\n## B\n\nbody b\n"
+
+
+def test_an_oracle_that_does_worse_removes_no_failures():
+    # Learned heatmaps: 1 of 2 flights succeeds; oracle: none. No negative "share removed".
+    episodes = make_episodes([
+        ("dagger@centroid", "seen", "segmenter", "green clock", ["success", "collision"], [1.0, 0.2]),
+        ("dagger@centroid", "seen", "similarity", "green clock", ["collision", "collision"], [0.2, 0.2]),
+    ])
+    lines = M.differences_from_paper(episodes, None, best_policy="dagger@centroid")
+    seen = next(l for l in lines if l.startswith("Learned vs oracle heatmaps") and ", seen (" in l)
+    assert "-50.0 pts" in seen
+    assert "removes none of the failures" in seen and "removes -" not in seen
+    md = build(episodes, None, None, {})
+    body = sections(md)["Learned vs oracle heatmaps for Centroid DAgger"]
+    assert "removes none of the failures" in body and "-100.0%" not in body
