@@ -85,9 +85,9 @@ def _oracle_share_text(gap: dict) -> str:
     share = gap["failure_share_removed"]
     if share is None:
         return ""
-    if gap["difference"] <= 0:
-        return ("; the oracle removes none of the failures: the policy was trained on other heatmaps, "
-                "so the oracle's are a distribution shift for it")
+    if gap["difference"] < 0:
+        return ("; the oracle removes none of the failures and does worse, so this gap bounds nothing about "
+                "perception (a policy trained on other heatmaps meets a distribution shift in the oracle's)")
     return f", i.e. the oracle removes {format_percent(share)} of the learned backend's failures"
 
 

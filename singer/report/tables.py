@@ -445,7 +445,8 @@ def perception_gap(episodes, policy: str, regime: str, *, learned: str | None = 
 
     Returns learned and oracle success rates, their difference, and the share of the learned
     backend's failures that the oracle turns into successes (difference / learned failure
-    rate); None when either side has no episodes or the learned backend never fails.
+    rate, 0 when the oracle does worse); None when either side has no episodes or the
+    learned backend never fails.
     """
     rows = _rows(episodes)
     learned = _main(rows, learned)
@@ -456,8 +457,9 @@ def perception_gap(episodes, policy: str, regime: str, *, learned: str | None = 
     if a.rate is None or b.rate is None:
         return None
     failure = 1.0 - a.rate
+    # An oracle that does worse removes no failures; a negative share would read as a fraction.
     return {"learned": a, "oracle": b, "difference": b.rate - a.rate,
-            "failure_share_removed": (b.rate - a.rate) / failure if failure > 0 else None}
+            "failure_share_removed": max(0.0, b.rate - a.rate) / failure if failure > 0 else None}
 
 
 def outcome_breakdown(episodes, *, regime: str = "seen", perception: str | None = None,
