@@ -1,8 +1,10 @@
-"""Stage wall times on the small profile: expert, augment, perception_train, heatmaps, bc.
+"""The whole pipeline, as `make run` runs it: wall time and peak memory per profile, and
+stage wall times on the small profile.
 
-Runs the real pipeline (`singer run bc@centroid --json`) in a throw-away store, so the
-figures are what `make run` spends on those stages on this machine, and reads BC's epoch
-count to report seconds per epoch.
+Each profile runs `singer run profile=P --json` in a scratch copy of the project with its own
+store, so nothing in the checkout (artifacts/, reports/latest/) is touched. Peak memory is
+the largest resident set of any process of the run (the CLI or a worker), as
+`/usr/bin/time -v` reports it. Goals from issue 7: small <= 15 min and < 6 GiB, tiny < 3 min.
 """
 
 from __future__ import annotations
@@ -12,31 +14,60 @@ import os
 import subprocess
 import sys
 import tempfile
+import time
 from pathlib import Path
 
+from singer.pipeline.scratch import scratch_project
+
 ROOT = Path(__file__).resolve().parents[1]
+GOALS_S = {"small": 15 * 60, "tiny": 3 * 60}
+MEMORY_GOAL_GIB = 6.0
 
 
-def main(profile: str = "small", target: str = "bc@centroid") -> dict:
+def _run_profile(profile: str) -> tuple[list[dict], float, float, dict]:
+    """(stage results, wall s, peak RSS GiB, bc@centroid summary) of one fresh run."""
+    script = (
+        "import json, resource, subprocess, sys, time\n"
+        "t = time.perf_counter()\n"
+        "p = subprocess.run(sys.argv[1:], capture_output=True, text=True)\n"
+        "wall = time.perf_counter() - t\n"
+        "sys.stderr.write(p.stderr[-2000:])\n"
+        "print(json.dumps({'rc': p.returncode, 'stdout': p.stdout, 'wall': wall,\n"
+        "                  'maxrss_kb': resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss}))\n")
     with tempfile.TemporaryDirectory() as tmp:
+        project = scratch_project(ROOT, Path(tmp) / "project", copy=("pipeline.yaml", "conf", "stages"),
+                                  link=("singer",))
         env = {**os.environ, "SINGER_STORE": str(Path(tmp) / "store")}
-        cmd = [sys.executable, "-m", "singer", "--project", str(ROOT), "run", target, f"profile={profile}", "--json"]
-        proc = subprocess.run(cmd, capture_output=True, text=True, env=env, timeout=1800)
-        if proc.returncode != 0:
-            raise RuntimeError(f"singer run failed ({proc.returncode}): {proc.stderr[-2000:]}")
-        results = json.loads(proc.stdout)
-        epochs_proc = subprocess.run(
-            [sys.executable, "-m", "singer", "--project", str(ROOT), "show", target, f"profile={profile}", "--json"],
-            capture_output=True, text=True, env=env, timeout=300)
-        summary = json.loads(epochs_proc.stdout).get("summary", {}) if epochs_proc.returncode == 0 else {}
-    seconds = {r["stage"]: round(float(r["seconds"]), 2) for r in results}
-    out = {"profile": profile, "stage_seconds": seconds}
-    if summary.get("epochs"):
-        # The stage also trains the (cheap, image-free) history net first: an upper bound.
-        out["bc_seconds_per_epoch_at_most"] = round(seconds.get(target, 0.0) / summary["epochs"], 2)
-        out["bc_epochs"] = summary["epochs"]
-        out["bc_peak_rss_mb"] = summary.get("peak_rss_mb")
-    for name in ("expert", "augment", "perception_train", "heatmaps"):
-        if name in seconds:
-            out[f"{name}_s"] = seconds[name]
+        singer = [sys.executable, "-m", "singer", "--project", str(project)]
+        # A fresh interpreter measures the run alone: RUSAGE_CHILDREN there covers the CLI and
+        # every worker it waited for, and nothing this benchmark process ran before.
+        proc = subprocess.run([sys.executable, "-c", script, *singer, "run", f"profile={profile}", "--json"],
+                              capture_output=True, text=True, env=env, timeout=3600)
+        measured = json.loads(proc.stdout)
+        if measured["rc"] != 0:
+            raise RuntimeError(f"singer run profile={profile} failed ({measured['rc']}): {proc.stderr[-2000:]}")
+        shown = subprocess.run([*singer, "show", "bc@centroid", f"profile={profile}", "--json"],
+                               capture_output=True, text=True, env=env, timeout=300)
+        summary = json.loads(shown.stdout).get("summary", {}) if shown.returncode == 0 else {}
+    return json.loads(measured["stdout"]), measured["wall"], measured["maxrss_kb"] / 2**20, summary
+
+
+def main(profiles: tuple[str, ...] = ("tiny", "small")) -> dict:
+    out: dict = {}
+    for profile in profiles:
+        started = time.perf_counter()
+        results, wall, peak_gib, summary = _run_profile(profile)
+        seconds = {r["stage"]: round(float(r["seconds"]), 2) for r in results}
+        row = {"wall_s": round(wall, 1), "peak_rss_gib": round(peak_gib, 3), "stage_seconds": seconds,
+               "wall_goal_s": GOALS_S.get(profile), "peak_rss_goal_gib": MEMORY_GOAL_GIB,
+               "meets_goals": wall <= GOALS_S.get(profile, float("inf")) and peak_gib < MEMORY_GOAL_GIB,
+               "bench_s": round(time.perf_counter() - started, 1)}
+        if summary.get("epochs"):
+            # The stage also trains the (cheap, image-free) history net first: an upper bound.
+            row["bc_seconds_per_epoch_at_most"] = round(seconds.get("bc@centroid", 0.0) / summary["epochs"], 2)
+            row["bc_epochs"] = summary["epochs"]
+            row["bc_peak_rss_mb"] = summary.get("peak_rss_mb")
+        out[profile] = row
+        out[f"{profile}_wall_s"] = row["wall_s"]
+        out[f"{profile}_peak_rss_gib"] = row["peak_rss_gib"]
     return out

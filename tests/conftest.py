@@ -10,8 +10,11 @@ from pathlib import Path
 
 import pytest
 
+from singer.pipeline.scratch import scratch_project
+
 TOY_PROJECT = Path(__file__).parent / "pipeline" / "toy_project"
 REPO = Path(__file__).resolve().parents[1]
+PROJECT_FILES = ("pipeline.yaml", "conf", "stages")  # what a run of the repository's pipeline reads
 
 
 @pytest.fixture
@@ -72,12 +75,4 @@ def run_statuses():
 def project_copy(tmp_path_factory) -> Path:
     """A copy of this repository's own pipeline (pipeline.yaml, conf/, stages/) with its
     singer/ linked in, so a test runs the real pipeline without touching the checkout."""
-    root = tmp_path_factory.mktemp("project")
-    for name in ("pipeline.yaml", "conf", "stages"):
-        src = REPO / name
-        if src.is_dir():
-            shutil.copytree(src, root / name, ignore=shutil.ignore_patterns("__pycache__"))
-        else:
-            shutil.copy(src, root / name)
-    os.symlink(REPO / "singer", root / "singer")
-    return root
+    return scratch_project(REPO, tmp_path_factory.mktemp("project"), copy=PROJECT_FILES, link=("singer",))
