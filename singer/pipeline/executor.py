@@ -23,10 +23,70 @@ from singer.pipeline.errors import PipelineError
 from singer.pipeline.progress import progress
 
 
-def _init_worker(paths: list[str]) -> None:
+def _init_worker(paths: list[str], parent_pid: int | None = None, pdeathsig: bool = True) -> None:
     for path in reversed(paths):
         if path not in sys.path:
             sys.path.insert(0, path)
+    if parent_pid is not None:
+        _die_with_parent(parent_pid, pdeathsig)
+
+
+def _die_with_parent(parent_pid: int, pdeathsig: bool = True) -> None:
+    """Make this pool worker exit when the `singer` process that started it dies.
+
+    A parent killed with SIGKILL cannot shut its pool down, and the workers would live on,
+    orphaned, until their current item ends (or forever, blocked on the call queue). On Linux
+    the kernel sends us SIGKILL when the parent dies (PR_SET_PDEATHSIG); elsewhere, or where
+    prctl is not at hand, a daemon thread notices the re-parenting within about a second.
+
+    PR_SET_PDEATHSIG fires when the parent *thread* that created this process exits, not the
+    whole parent process. That is fine here: with the spawn start method ProcessPoolExecutor
+    starts its workers lazily from `submit`, i.e. in the thread that calls `ctx.map`, which is
+    the thread running the stage; that same thread closes the pool (`ctx.close()`) before the
+    stage ends, so it outlives every worker it started. As a guard, `_ensure_pool` passes
+    `pdeathsig=False` when the pool is made off the main thread (whose lifetime we cannot
+    vouch for), and then only the polling thread is used: `getppid()` changes only when the
+    whole parent process is gone, whichever of its threads exits.
+    """
+    if pdeathsig and sys.platform.startswith("linux") and _set_pdeathsig():
+        if os.getppid() != parent_pid:  # the parent died before prctl took effect
+            os._exit(1)
+        return
+    _start_parent_watch(parent_pid)
+
+
+def _set_pdeathsig() -> bool:
+    """prctl(PR_SET_PDEATHSIG, SIGKILL) through ctypes; False where that is not possible."""
+    try:
+        import ctypes
+        import signal
+
+        libc = ctypes.CDLL(None, use_errno=True)
+        pr_set_pdeathsig = 1  # <linux/prctl.h>
+        zero = ctypes.c_ulong(0)
+        return libc.prctl(pr_set_pdeathsig, ctypes.c_ulong(int(signal.SIGKILL)), zero, zero, zero) == 0
+    except (OSError, AttributeError, ValueError):
+        return False
+
+
+def _start_parent_watch(parent_pid: int, interval: float = 1.0) -> None:
+    """A daemon thread that ends this process (os._exit) once its parent is no longer `parent_pid`."""
+    import threading
+    import time
+
+    def watch() -> None:
+        while True:
+            if os.getppid() != parent_pid:
+                os._exit(1)
+            time.sleep(interval)
+
+    threading.Thread(target=watch, name="singer-parent-watch", daemon=True).start()
+
+
+def _pool_made_on_main_thread() -> bool:
+    import threading
+
+    return threading.current_thread() is threading.main_thread()
 
 
 def _note(error: BaseException, index: int, item: Any) -> BaseException:
@@ -79,7 +139,7 @@ class ProcessExecutor(Executor):
                 max_workers=self.workers,
                 mp_context=multiprocessing.get_context("spawn"),
                 initializer=_init_worker,
-                initargs=(paths,),
+                initargs=(paths, os.getpid(), _pool_made_on_main_thread()),
             )
         return self._pool
 
