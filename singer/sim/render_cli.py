@@ -39,6 +39,38 @@ def build_parser() -> argparse.ArgumentParser:
     return p
 
 
+# Options whose value is a comma-separated list of numbers, which may start with '-'.
+_NUMBER_LIST_OPTIONS = ("--pose", "--background")
+
+
+def _is_number_list(text: str) -> bool:
+    try:
+        [float(v) for v in text.split(",")]
+    except ValueError:
+        return False
+    return True
+
+
+def _attach_negative_values(argv: list[str]) -> list[str]:
+    """`--pose -0.35,0,1.2,0` -> `--pose=-0.35,0,1.2,0`: argparse would take a value that
+    starts with '-' (and is not a plain negative number) for an option and fail."""
+    out: list[str] = []
+    i = 0
+    while i < len(argv):
+        arg = argv[i]
+        if arg == "--":
+            out.extend(argv[i:])
+            break
+        if (arg in _NUMBER_LIST_OPTIONS and i + 1 < len(argv) and argv[i + 1].startswith("-")
+                and _is_number_list(argv[i + 1])):
+            out.append(f"{arg}={argv[i + 1]}")
+            i += 2
+            continue
+        out.append(arg)
+        i += 1
+    return out
+
+
 def _floats(text: str, count: int, what: str) -> list[float]:
     parts = text.split(",")
     try:
@@ -81,7 +113,7 @@ def _load_scene(args):
 
 def main(argv: list[str]) -> int:
     try:
-        args = build_parser().parse_args(argv)
+        args = build_parser().parse_args(_attach_negative_values(list(argv)))
     except _ArgumentError as error:
         print(f"singer render: error: {error}", file=sys.stderr)
         return 2

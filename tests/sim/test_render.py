@@ -347,6 +347,33 @@ def test_cli_renders_a_ply_scene_and_the_room(tmp_path, capsys):
     assert cv2.imread(str(room_png)).std() > 5  # the room has visual structure
 
 
+def test_cli_takes_negative_numbers_after_pose_and_background(tmp_path, capsys):
+    # `--pose -0.35,...` used to be read as an unknown flag; it must mean the same as `--pose=-0.35,...`.
+    cv2 = pytest.importorskip("cv2")
+    from singer.sim.ply import write_scene
+    from singer.sim.render_cli import main
+
+    scene = make_scene(8, 300)
+    scene.targets = [Target(query="thing 0", label_id=0, centroid=np.array([3.0, 0.0, 0.0]), r1=1.0, r2=0.4)]
+    ply, _ = write_scene(scene, tmp_path / "scene.ply")
+    out = tmp_path / "negative.png"
+    assert main(["--scene", str(ply), "--pose", "-0.35,0,0.2,-10", "--width", "40", "--height", "24",
+                 "--repeat", "1", "--background", "-0,0.5,1", "--out", str(out)]) == 0
+    assert "pose x=-0.35 y=0.00 z=0.20 yaw=-10.0 deg" in capsys.readouterr().out
+    image = cv2.imread(str(out))
+    assert image.shape == (24, 40, 3)
+    expected = SplatRenderer(make_scene(8, 300), Camera.scaled(40, 24), background=(0, 0.5, 1)).render_state(
+        frames.hover_state([-0.35, 0.0, 0.2], math.radians(-10.0))).rgb_uint8()
+    assert np.abs(image[..., ::-1].astype(int) - expected).max() <= 1
+    assert image.std() > 5
+
+    # A value that is not a number list is still an error, not silently taken as the pose.
+    assert main(["--scene", str(ply), "--pose", "-1,2", "--out", str(tmp_path / "bad.png")]) == 2
+    assert "--pose must be 4 comma-separated numbers" in capsys.readouterr().err
+    assert main(["--scene", str(ply), "--pose", "--width", "40", "--out", str(tmp_path / "bad.png")]) == 2
+    assert not (tmp_path / "bad.png").exists()
+
+
 @pytest.mark.parametrize("argv", [
     ["--pose", "1,2", "--out", "x.png"],
     ["--out", "frame.jpg"],
