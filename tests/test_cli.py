@@ -2,11 +2,12 @@
 
 from __future__ import annotations
 
-import importlib.util
 import json
+import os
 import re
 import subprocess
 import sys
+from pathlib import Path
 
 
 def test_run_prints_one_line_per_stage_then_json_when_cached(toy, singer):
@@ -124,13 +125,40 @@ def test_exit_codes(toy, singer):
     singer(toy, "frobnicate", check=2)
 
 
-def test_render_without_its_module_exits_2(toy, singer):
-    if importlib.util.find_spec("singer.sim.render_cli") is not None:
-        import pytest
+def test_render_writes_a_png_of_the_requested_size(toy, singer, tmp_path):
+    import cv2
+    import numpy as np
 
-        pytest.skip("singer.sim.render_cli exists; its own tests cover it")
-    proc = singer(toy, "render", check=2)
-    assert "render_cli" in proc.stderr
+    out = tmp_path / "views" / "room.png"
+    # A negative coordinate right after --pose must be taken as its value, not as a flag.
+    proc = singer(toy, "render", "--pose", "-0.35,0,1.2,0", "--width", "32", "--height", "18",
+                  "--repeat", "1", "--out", str(out), check=0)
+    assert f"wrote {out}" in proc.stdout and "32x18" in proc.stdout
+    data = out.read_bytes()
+    assert data[:8] == b"\x89PNG\r\n\x1a\n" and data[12:16] == b"IHDR"
+    assert (int.from_bytes(data[16:20], "big"), int.from_bytes(data[20:24], "big")) == (32, 18)
+    image = cv2.imread(str(out), cv2.IMREAD_UNCHANGED)
+    assert image.shape == (18, 32, 3) and image.dtype == np.uint8
+    assert image.std() > 5  # the room's structure, not a flat fill
+    assert (image.max(axis=2) > 0).mean() > 0.25  # drawn pixels, not the black background
+
+
+def test_render_without_its_module_exits_2(tmp_path):
+    code = (
+        "import sys\n"
+        "class Block:\n"
+        "    def find_spec(self, name, path=None, target=None):\n"
+        "        if name == 'singer.sim.render_cli':\n"
+        "            raise ModuleNotFoundError(f'No module named {name!r}', name=name)\n"
+        "sys.meta_path.insert(0, Block())\n"
+        "from singer.cli import main\n"
+        "sys.exit(main(['render', '--out', 'x.png']))\n"
+    )
+    env = dict(os.environ, PYTHONPATH=os.pathsep.join([str(Path(__file__).resolve().parents[1]), os.environ.get("PYTHONPATH", "")]))
+    proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, cwd=tmp_path, env=env, timeout=120)
+    assert proc.returncode == 2, proc.stderr
+    assert "singer.sim.render_cli is not installed" in proc.stderr
+    assert not (tmp_path / "x.png").exists()
 
 
 def test_importing_the_cli_imports_no_heavy_library():
