@@ -1,5 +1,6 @@
 # The default singer pipeline. Each stage declares the code and config it reads, so the
 # cache can never go stale; see DESIGN.md for the meaning of every key.
+schema: singer.schema:Config   # the composed config is checked against it before any stage runs
 stages:
   scene:
     run: stages.scene:run

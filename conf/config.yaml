@@ -9,6 +9,9 @@ defaults:
 
 seed: 0
 
+engine:
+  strict_env: false         # true: third-party package versions the stage imports enter its cache key
+
 collision:
   voxel_m: 0.05
   opacity_min: 0.3

@@ -38,6 +38,7 @@ from typing import Any, Callable
 
 from singer.pipeline.config import ConfigView, compose_config, declared_tree, get_path, hydra_value, restrict
 from singer.pipeline.errors import PipelineError, is_bad_input
+from singer.pipeline.schema import load_schema, validate_config
 from singer.pipeline.spec import PipelineSpec, Stage, load_spec, split_dep
 from singer.store import Store, sha256_json
 from singer.store.fsutil import remove_tree
@@ -124,6 +125,11 @@ class Project:
         self.conf_dir = self.root / "conf"
         cache = self.store.cache / "compose"
         self.config = compose_config(self.conf_dir, self.overrides, cache)
+        # Typed config: every composed config is checked before anything runs (exit 2).
+        schema = load_schema(self.spec.schema) if self.spec.schema else None
+        if schema is not None:
+            validate_config(self.config, schema)
+        validated: set[tuple[str, ...]] = set()  # foreach override lists already checked
         seed = self.config.get("seed")
         if not isinstance(seed, int) or isinstance(seed, bool):
             raise PipelineError(f"config: `seed` must be a top-level integer, got {seed!r}")
@@ -142,6 +148,10 @@ class Project:
                 extra = [_override_text(k, v) for k, v in stage.overrides.items()]
                 try:
                     cfg = compose_config(self.conf_dir, self.overrides + extra, cache)
+                    # Variants with equal overrides (bc@plain, dagger@plain) compose equal configs.
+                    if schema is not None and tuple(extra) not in validated:
+                        validate_config(cfg, schema)
+                        validated.add(tuple(extra))
                 except PipelineError as error:
                     raise PipelineError(f"pipeline.yaml: stage '{stage.name}': foreach overrides: {error}") from None
             else:

@@ -17,6 +17,9 @@ Shape (keys other than these are an error, so a typo never silently disables som
                                     # or cached, copy its outputs into this project folder
 
 A variant is addressed `NAME@VARIANT`, its outputs `NAME@VARIANT.OUT`.
+
+An optional top-level `schema: module:Dataclass` (imported from the project directory) is the
+config's type: the engine checks every composed config against it before any stage runs.
 """
 
 from __future__ import annotations
@@ -32,7 +35,7 @@ import yaml
 from singer.pipeline.errors import PipelineError
 
 STAGE_KEYS = {"run", "code", "params", "deps", "outs", "foreach", "desc", "publish"}
-TOP_KEYS = {"stages"}
+TOP_KEYS = {"stages", "schema"}
 NAME_RE = re.compile(r"^[A-Za-z_][A-Za-z0-9_\-]*$")
 RUN_RE = re.compile(r"^[A-Za-z_][\w.]*:[A-Za-z_]\w*$")
 DEP_RE = re.compile(r"^(?P<stage>[A-Za-z_][A-Za-z0-9_\-]*)(@(?P<variant>[A-Za-z0-9_\-]+|\*))?\.(?P<out>[A-Za-z_][\w\-]*)$")
@@ -106,6 +109,7 @@ class PipelineSpec:
     path: Path
     stages: dict[str, Stage]  # expanded, in topological order
     bases: dict[str, list[str]]  # base name -> its stage names (variants, or itself)
+    schema: str | None = None  # "module:attribute" of the config's dataclass schema
 
     def resolve_targets(self, names: list[str]) -> list[str]:
         """Stage names for CLI targets: 'train' means every variant; 'train@small' one."""
@@ -174,6 +178,9 @@ def load_spec(project: Path, check_imports: bool = True) -> PipelineSpec:
     unknown = set(raw) - TOP_KEYS
     if unknown:
         raise _fail(None, f"unknown top-level key(s): {', '.join(sorted(map(str, unknown)))}")
+    schema = raw.get("schema")
+    if schema is not None and (not isinstance(schema, str) or not RUN_RE.match(schema)):
+        raise _fail(None, f"`schema` must be 'module:attribute' (a dataclass), got {schema!r}")
     stages_raw = raw["stages"]
     if not isinstance(stages_raw, dict) or not stages_raw:
         raise _fail(None, "`stages:` must be a non-empty mapping")
@@ -276,7 +283,7 @@ def load_spec(project: Path, check_imports: bool = True) -> PipelineSpec:
                 publish=d["publish"],
             )
     order = _topological_order(expanded)
-    return PipelineSpec(path=path, stages={n: expanded[n] for n in order}, bases=bases)
+    return PipelineSpec(path=path, stages={n: expanded[n] for n in order}, bases=bases, schema=schema)
 
 
 def _expand_dep(stage: str, dep: str, definitions: dict, bases: dict) -> list[str]:

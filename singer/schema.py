@@ -1,0 +1,256 @@
+"""The schema of singer's composed config (conf/): one dataclass per config group.
+
+`pipeline.yaml` names `singer.schema:Config`; the engine checks every composed config against
+it (`singer.pipeline.schema.validate_config`) before any stage runs, so a typo or an
+out-of-range override exits 2 naming the key instead of failing minutes into a run. Bounds are
+`field(metadata=...)` with ge/gt/le/lt. This module is plain dataclasses and imports nothing
+heavy: a no-op `singer run` imports it (each class has a docstring, which also spares
+`dataclass` an `inspect.signature` call per class at import).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Literal
+
+HeatmapBackend = Literal["similarity", "learned", "clipseg"]  # singer.perception.backend.BACKENDS
+
+
+def _ge(bound):
+    return field(metadata={"ge": bound})
+
+
+def _gt(bound):
+    return field(metadata={"gt": bound})
+
+
+def _fraction():
+    return field(metadata={"ge": 0.0, "le": 1.0})
+
+
+def _split_fraction():
+    # split_branches needs at least one training branch: [0, 1).
+    return field(metadata={"ge": 0.0, "lt": 1.0})
+
+
+@dataclass
+class Engine:
+    """`engine`: how the pipeline engine keys stages."""
+
+    strict_env: bool  # third-party package versions a stage imports enter its cache key
+
+
+@dataclass
+class Collision:
+    """`collision`: the distance field built from the scene's Gaussians."""
+
+    voxel_m: float = _gt(0.0)
+    opacity_min: float = _fraction()
+    outlier_neighbors: int = _ge(1)
+    outlier_sigma: float = _gt(0.0)
+
+
+@dataclass
+class Sim:
+    """`sim`: episode physics, noise and termination."""
+
+    collision_radius_m: float = _ge(0.0)
+    success_distance_m: float = _gt(0.0)
+    sensor_noise_std: float = _ge(0.0)
+    model_noise_std: float = _ge(0.0)
+    max_time_s: float = _gt(0.0)
+
+
+@dataclass
+class Camera:
+    """`camera`: render resolutions (policy input, MCAP logging)."""
+
+    # The policy's input: SqueezeNet needs >= 17 px (singer.policy.squeezenet.MIN_INPUT_SIZE).
+    width: int = _ge(17)
+    height: int = _ge(17)
+    mcap_width: int = _ge(8)
+    mcap_height: int = _ge(8)
+
+
+@dataclass
+class Mpc:
+    """`expert.mpc`: the MPC expert's horizon and solver."""
+
+    horizon: int = _ge(1)
+    solver: Literal["sqpmethod", "ipopt", "fatrop"] = field()  # singer.expert.mpc.SOLVERS
+
+
+@dataclass
+class Expert:
+    """`expert`: RRT* branches, their time parameterisation and the expert flights."""
+
+    nbranches: int = _ge(1)
+    altitude_band_m: tuple[float, float] = _ge(0.0)  # (low, high) above the floor
+    clearance_m: float = _ge(0.0)
+    merge_distance_m: float = _ge(0.0)
+    edge_resolution_m: float = _gt(0.0)
+    rrt_iterations: int = _ge(1)
+    min_reference_clearance_m: float = _ge(0.0)
+    speed_mps: float = _gt(0.0)
+    hover_s: float = _ge(0.0)
+    unseen_per_object: int = _ge(0)  # 0: no unseen launches
+    mcap_every: int = _ge(1)
+    batch: int = _ge(1)
+    mpc: Mpc = field()
+
+
+@dataclass
+class Augment:
+    """`augment`: perturbed re-flights of every expert branch."""
+
+    reps: int = _ge(1)  # rollouts per branch; 0 would leave BC no samples
+    pos_m: float = _ge(0.0)  # half-widths of the uniform start perturbations
+    vel_mps: float = _ge(0.0)
+    quat: float = _ge(0.0)
+    mass_frac: float = field(metadata={"ge": 0.0, "lt": 1.0})  # factor 1 +- frac must stay positive
+    thrust_frac: float = field(metadata={"ge": 0.0, "lt": 1.0})
+    batch: int = _ge(1)
+
+
+@dataclass
+class Policy:
+    """`policy`: what the SV-Net policy sees."""
+
+    image_kind: Literal["heatmap", "rgb"] = field()  # singer.policy.svnet.IMAGE_KINDS
+    centroid: bool = field()
+
+
+@dataclass
+class BC:
+    """`bc`: behavioral cloning."""
+
+    epochs: int = _ge(1)
+    history_epochs: int = _ge(1)
+    lr: float = _gt(0.0)
+    batch_size: int = _ge(1)
+    val_fraction: float = _split_fraction()
+
+
+@dataclass
+class Dagger:
+    """`dagger`: DAgger rounds with best-round rollback."""
+
+    rounds: int = _ge(0)  # 0: round 0 (the BC policy) only
+    epochs: int = _ge(1)
+    lr: float = _gt(0.0)
+    rollouts_per_round: int = _ge(1)
+    val_rollouts: int = _ge(1)
+    beta: float = _fraction()  # a probability
+
+
+@dataclass
+class Failures:
+    """`failures`: the hard branches kept for offline RL."""
+
+    max_hard: int = _ge(1)  # IQL's offline data comes from these branches
+
+
+@dataclass
+class IQL:
+    """`iql`: offline implicit Q-learning on the failures."""
+
+    mode: Literal["full", "head"] = field()  # singer.learn.iql.IQL_MODES
+    steps_full: int = _ge(1)
+    steps_head: int = _ge(1)
+    expectile: float = field(metadata={"gt": 0.0, "lt": 1.0})  # as IQLConfig checks
+    temperature: float = _ge(0.0)
+    gamma: float = _fraction()
+    tau: float = field(metadata={"gt": 0.0, "le": 1.0})
+    batch_size: int = _ge(1)
+    lr: float = _gt(0.0)
+
+
+@dataclass
+class Evaluate:
+    """`evaluate`: the evaluation protocol."""
+
+    queries: list[str] | None = field()  # null: every target of the scene
+    seen_per_object: int = _ge(1)
+    unseen_per_object: int = _ge(0)
+    mcap_episodes: int = _ge(0)
+    oracle_backend: HeatmapBackend = field()
+
+
+@dataclass
+class Report:
+    """`report`: the report's figures."""
+
+    examples: int = _ge(1)
+
+
+@dataclass
+class Executor:
+    """`executor` (group: local | ray): where `ctx.map` runs."""
+
+    kind: Literal["local", "ray"] = field()
+    workers: int | None = _ge(1)  # null: the number of CPUs
+    address: str | None = None  # ray only (executor/local.yaml has no such key)
+
+
+@dataclass
+class Scene:
+    """`scene` (group: room | ply): the procedural room or a user's 3DGS PLY."""
+
+    kind: Literal["room", "ply"] = field()
+    path: str | None = field()  # the PLY (scene=ply); "???" until set, which the scene stage reports
+    yaml: str | None = field()
+    seed: int = _ge(0)  # numpy seeds are non-negative
+    density: float = _gt(0.0)
+
+
+@dataclass
+class Clipseg:
+    """`perception.clipseg`: the CLIPSeg backend."""
+
+    path: str | None = field()
+    batch_size: int = _ge(1)
+
+
+@dataclass
+class PerceptionTrain:
+    """`perception.train`: the in-pipeline segmenter's training."""
+
+    frames: int = _ge(1)
+    epochs: int = _ge(1)
+    batch_size: int = _ge(1)
+    lr: float = _gt(0.0)
+    val_fraction: float = _split_fraction()
+
+
+@dataclass
+class Perception:
+    """`perception` (group: learned | similarity | clipseg): the heatmap backends."""
+
+    backend: HeatmapBackend = field()  # heatmaps the policy trains on
+    eval_backend: HeatmapBackend = field()  # heatmaps at deployment
+    clipseg: Clipseg = field()
+    train: PerceptionTrain = field()
+
+
+@dataclass
+class Config:
+    """The whole composed config (conf/config.yaml plus its groups and profile)."""
+
+    seed: int = _ge(0)
+    profile_name: str = field()
+    engine: Engine = field()
+    collision: Collision = field()
+    sim: Sim = field()
+    camera: Camera = field()
+    expert: Expert = field()
+    augment: Augment = field()
+    policy: Policy = field()
+    bc: BC = field()
+    dagger: Dagger = field()
+    failures: Failures = field()
+    iql: IQL = field()
+    evaluate: Evaluate = field()
+    report: Report = field()
+    executor: Executor = field()
+    scene: Scene = field()
+    perception: Perception = field()

@@ -1,0 +1,100 @@
+"""The repository's config fits singer.schema for every group choice, and a bad override
+exits 2 naming its key before any stage runs."""
+
+from __future__ import annotations
+
+import dataclasses
+import itertools
+import re
+import typing
+from pathlib import Path
+
+import pytest
+
+from singer.pipeline.config import compose_config
+from singer.pipeline.schema import validate_config
+from singer.pipeline.spec import load_spec
+from singer.schema import Config
+
+ROOT = Path(__file__).resolve().parents[1]
+
+PROFILES = ("tiny", "small", "paper")
+SCENES = (["scene=room"], ["scene=ply", "scene.path=/nowhere/scene.ply"])
+PERCEPTIONS = (["perception=learned"], ["perception=similarity"],
+               ["perception=clipseg", "perception.clipseg.path=/nowhere/clipseg"])
+EXECUTORS = ("local", "ray")
+
+
+@pytest.mark.parametrize("profile", PROFILES)
+def test_every_group_combination_validates(profile):
+    for scene, perception, executor in itertools.product(SCENES, PERCEPTIONS, EXECUTORS):
+        overrides = [f"profile={profile}", *scene, *perception, f"executor={executor}"]
+        config = compose_config(ROOT / "conf", overrides)
+        validate_config(config, Config)
+        assert config["profile_name"] == profile and config["executor"]["kind"] == executor
+
+
+def test_the_pipeline_names_the_schema_and_the_engine_group_exists():
+    assert load_spec(ROOT, check_imports=False).schema == "singer.schema:Config"
+    config = compose_config(ROOT / "conf", [])
+    assert config["engine"] == {"strict_env": False}
+
+
+def test_foreach_variants_validate():
+    """Each foreach variant's overrides compose into a config the schema accepts."""
+    from singer.pipeline.engine import _override_text
+
+    spec = load_spec(ROOT, check_imports=False)
+    for stage in spec.stages.values():
+        if stage.overrides:
+            extra = [_override_text(k, v) for k, v in stage.overrides.items()]
+            validate_config(compose_config(ROOT / "conf", ["profile=tiny", *extra]), Config)
+
+
+def test_the_schema_covers_every_composed_key():
+    """No schema field goes unused: the schema is the config's shape, not a superset of it."""
+    config = compose_config(ROOT / "conf", ["executor=ray"])
+
+    def walk(data: dict, cls: type, path: str) -> None:
+        hints = typing.get_type_hints(cls)
+        for f in dataclasses.fields(cls):
+            assert f.name in data, f"{path}{f.name} is in the schema but not in conf/"
+            if dataclasses.is_dataclass(hints[f.name]):
+                walk(data[f.name], hints[f.name], f"{path}{f.name}.")
+
+    walk(config, Config, "")
+
+
+STAGE_LINE = re.compile(r"^\S+\s+(ran|cached|failed|skipped)\b", re.M)
+
+
+@pytest.mark.parametrize(
+    "override, key",
+    [
+        ("bc.epochs=abc", "bc.epochs"),
+        ("camera.width=4", "camera.width"),
+        ("augment.reps=-1", "augment.reps"),
+        ("bc.nosuch=1", "bc.nosuch"),  # Hydra's struct mode rejects it
+        ("+bc.nosuch=1", "bc.nosuch"),  # Hydra adds it; the schema rejects it
+        ("perception.train.val_fraction=1.5", "perception.train.val_fraction"),
+        ("executor.workers=0", "executor.workers"),
+        ("iql.mode=half", "iql.mode"),
+    ],
+)
+def test_a_bad_override_exits_2_before_any_stage_runs(project_copy, singer, tmp_path, monkeypatch, override, key):
+    store = tmp_path / "store"
+    monkeypatch.setenv("SINGER_STORE", str(store))
+    proc = singer(project_copy, "run", "profile=tiny", override)
+    assert proc.returncode == 2, f"stdout:\n{proc.stdout}\nstderr:\n{proc.stderr}"
+    assert key in proc.stderr
+    assert not STAGE_LINE.search(proc.stdout + proc.stderr)
+    assert not list((store / "actions").glob("*.json"))
+
+
+def test_a_schema_error_says_what_was_expected(project_copy, singer, tmp_path, monkeypatch):
+    monkeypatch.setenv("SINGER_STORE", str(tmp_path / "store"))
+    proc = singer(project_copy, "run", "profile=tiny", "bc.epochs=abc")
+    assert "config: bc.epochs = 'abc': expected an integer >= 1" in proc.stderr
+    proc = singer(project_copy, "status", "profile=tiny", "+bc.nosuch=1")
+    assert proc.returncode == 2
+    assert "config: bc.nosuch = 1: unknown key" in proc.stderr and "epochs" in proc.stderr
