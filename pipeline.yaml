@@ -1,30 +1,28 @@
-# The default singer pipeline. Each stage declares the code and config it reads, so the
-# cache can never go stale; see DESIGN.md for the meaning of every key.
+# The default singer pipeline. A stage's key covers the Python files its `run` module imports
+# (traced by the engine), the config subtrees in `params:`, the contents of the files named by
+# `files:` and its inputs' hashes, so the cache cannot go stale. Every key: docs/pipeline.md.
 schema: singer.schema:Config   # the composed config is checked against it before any stage runs
 stages:
   scene:
     run: stages.scene:run
-    code: [stages/scene.py, stages/common.py, singer/sim]
     params: [scene, collision]
+    files: [scene.path, scene.yaml]   # a user's PLY and its metadata, hashed by content
     outs: {ply: scene.ply, meta: scene.yaml, field: collision.npz}
 
   expert:
     run: stages.expert:run
-    code: [stages/expert.py, stages/common.py, singer/sim, singer/expert, singer/io]
     params: [expert, sim, camera]
     deps: [scene.ply, scene.meta, scene.field]
     outs: {trajectories: trajectories.parquet, launches: launches.parquet, mcap: expert.mcap}
 
   augment:
     run: stages.augment:run
-    code: [stages/augment.py, stages/common.py, singer/sim, singer/expert, singer/policy/history.py]
     params: [augment, expert.mpc, sim, camera]
     deps: [scene.ply, scene.meta, scene.field, expert.trajectories]
     outs: {samples: samples.parquet}
 
   perception_train:
     run: stages.perception_train:run
-    code: [stages/perception_train.py, stages/common.py, singer/sim, singer/perception]
     params: [perception, camera]
     deps: [scene.ply, scene.meta, scene.field]
     outs: {weights: segmenter.safetensors, config: segmenter.json, metrics: metrics.json,
@@ -32,8 +30,8 @@ stages:
 
   heatmaps:
     run: stages.heatmaps:run
-    code: [stages/heatmaps.py, stages/common.py, singer/sim, singer/perception]
     params: [perception, camera]
+    files: [perception.clipseg.path]  # CLIPSeg weights folder, when perception=clipseg
     deps: [scene.ply, scene.meta, scene.field, augment.samples, perception_train.weights, perception_train.config, perception_train.embeddings]
     outs: {heatmaps: heatmaps.parquet}
 
@@ -42,7 +40,6 @@ stages:
       plain: {policy.centroid: false}
       centroid: {policy.centroid: true}
     run: stages.bc:run
-    code: [stages/bc.py, stages/common.py, singer/policy, singer/learn]
     params: [bc, policy, camera]
     deps: [augment.samples, heatmaps.heatmaps]
     outs: {weights: policy.safetensors, config: policy.json, curves: curves.parquet}
@@ -52,8 +49,8 @@ stages:
       plain: {policy.centroid: false}
       centroid: {policy.centroid: true}
     run: stages.dagger:run
-    code: [stages/dagger.py, stages/common.py, singer/sim, singer/expert, singer/perception, singer/policy, singer/learn]
     params: [dagger, policy, camera, sim, augment, expert.mpc, perception]
+    files: [perception.clipseg.path]  # CLIPSeg weights folder, when perception=clipseg
     deps: [bc@${variant}.weights, bc@${variant}.config, scene.ply, scene.meta, scene.field,
            expert.trajectories, augment.samples, heatmaps.heatmaps,
            perception_train.weights, perception_train.config, perception_train.embeddings]
@@ -61,8 +58,8 @@ stages:
 
   failures:
     run: stages.failures:run
-    code: [stages/failures.py, stages/common.py, singer/sim, singer/expert, singer/perception, singer/policy, singer/learn]
     params: [failures, sim, camera, augment, expert.mpc, perception]
+    files: [perception.clipseg.path]  # CLIPSeg weights folder, when perception=clipseg
     deps: [dagger@centroid.weights, dagger@centroid.config, scene.ply, scene.meta, scene.field,
            expert.trajectories, perception_train.weights, perception_train.config, perception_train.embeddings]
     outs: {offline: offline.parquet, hard: hard_branches.json}
@@ -72,15 +69,14 @@ stages:
       full: {iql.mode: full}
       head: {iql.mode: head}
     run: stages.iql:run
-    code: [stages/iql.py, stages/common.py, singer/policy, singer/learn]
     params: [iql]
     deps: [failures.offline, dagger@centroid.weights, dagger@centroid.config]
     outs: {weights: policy.safetensors, config: policy.json, losses: losses.parquet}
 
   evaluate:
     run: stages.evaluate:run
-    code: [stages/evaluate.py, stages/common.py, singer/sim, singer/expert, singer/perception, singer/policy, singer/learn, singer/io]
     params: [evaluate, sim, camera, perception, expert.mpc, augment]
+    files: [perception.clipseg.path]  # CLIPSeg weights folder, when perception=clipseg
     deps: [scene.ply, scene.meta, scene.field, expert.trajectories, expert.launches,
            failures.hard, perception_train.weights, perception_train.config, perception_train.embeddings,
            bc@plain.weights, bc@plain.config, bc@centroid.weights, bc@centroid.config,
@@ -91,7 +87,6 @@ stages:
   report:
     run: stages.report:run
     publish: reports/latest     # the engine copies the outputs here after every run, cached or not
-    code: [stages/report.py, stages/common.py, singer/report]
     params: [report, camera]
     deps: [evaluate.episodes, dagger@plain.rounds, dagger@centroid.rounds,
            bc@plain.curves, bc@centroid.curves, scene.ply, scene.meta, scene.field,

@@ -93,13 +93,16 @@ def cmd_status(args) -> int:
     rows = assess(project, names)
     project.close()
     if args.json:
-        print(json.dumps([{"stage": r.stage, "state": r.state, "reasons": r.reasons} for r in rows], indent=1))
+        print(json.dumps([{"stage": r.stage, "state": r.state, "reasons": r.reasons, "warnings": r.warnings}
+                          for r in rows], indent=1))
         return 0
     width = max(len(r.stage) for r in rows) if rows else 0
     for row in rows:
         print(f"{row.stage.ljust(width)}  {row.state}")
         for reason in row.reasons:
             print(f"{' ' * width}    - {reason}")
+        for warning in row.warnings:
+            print(f"{' ' * width}    ! {warning} (engine.strict_env=true puts versions in the key)")
     return 0
 
 
@@ -161,6 +164,12 @@ def cmd_show(args) -> int:
 
 
 def cmd_export(args) -> int:
+    # TARGET and PATH are the two non-override words, wherever the overrides stand.
+    words = [w for w in args.items + [args.path] if not ("=" in w or w.startswith("~"))]
+    if len(words) != 2:
+        raise PipelineError(f"export needs TARGET and PATH (plus any overrides), got {words or 'neither'}")
+    args.items = [words[0]] + [w for w in args.items + [args.path] if w not in words]
+    args.path = words[1]
     target = _resolve(args)
     outputs = target.outputs()
     dest = Path(args.path)

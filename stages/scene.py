@@ -7,15 +7,17 @@ from pathlib import Path
 
 def run(ctx):
     from singer.sim.collision import DistanceField
-    from singer.sim.ply import read_scene, write_scene
+    from singer.sim.ply import SceneFormatError, read_scene, write_scene
     from singer.sim.room import build_room
 
     cfg = ctx.cfg.scene
     if cfg.kind == "room":
         scene = build_room(seed=int(cfg.seed), density=float(cfg.density))
     elif cfg.kind == "ply":
-        yaml_path = Path(cfg.yaml) if cfg.get("yaml") else None
-        scene = read_scene(Path(cfg.path), yaml_path)
+        if not cfg.get("yaml"):
+            # The metadata must be named in the config, so `files: [scene.yaml]` hashes it.
+            raise SceneFormatError("scene.yaml is null: name the scene's metadata YAML (default: beside the PLY)")
+        scene = read_scene(Path(cfg.path), Path(cfg.yaml))
     else:
         raise ValueError(f"scene.kind must be 'room' or 'ply', got {cfg.kind!r}")
     write_scene(scene, ctx.output("ply"), ctx.output("meta"))

@@ -40,7 +40,7 @@ def test_dry_run_says_what_would_run_and_why(toy, singer):
 
 def test_status_json_shape_and_reasons(toy, singer):
     rows = json.loads(singer(toy, "status", "--json", check=0).stdout)
-    assert [set(r) for r in rows] == [{"stage", "state", "reasons"}] * 8
+    assert [set(r) for r in rows] == [{"stage", "state", "reasons", "warnings"}] * 8
     assert {r["state"] for r in rows} == {"never-run"}
     singer(toy, "run", check=0)
     rows = {r["stage"]: r for r in json.loads(singer(toy, "status", "model.depth=3", "--json", check=0).stdout)}

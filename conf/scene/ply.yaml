@@ -1,6 +1,6 @@
 # A 3DGS PLY trained elsewhere (splatfacto, the reference 3DGS code) plus its metadata YAML.
 kind: ply
 path: ???              # scene=ply scene.path=/abs/path/scene.ply
-yaml: null             # default: the PLY's path with .yaml
+yaml: ${with_suffix:${scene.path},.yaml}   # the metadata YAML; default: beside the PLY
 seed: 0
 density: 1.0

@@ -84,6 +84,7 @@ def _hydra_compose(conf_dir: Path, overrides: list[str]) -> dict:
     from omegaconf import OmegaConf
     from omegaconf.errors import OmegaConfBaseException
 
+    _register_resolvers(OmegaConf)
     GlobalHydra.instance().clear()
     try:
         with initialize_config_dir(config_dir=str(conf_dir), version_base="1.3", job_name="singer"):
@@ -98,6 +99,13 @@ def _hydra_compose(conf_dir: Path, overrides: list[str]) -> dict:
     if not isinstance(data, dict):
         raise PipelineError("config: the composed config is not a mapping")
     return data
+
+
+def _register_resolvers(omegaconf) -> None:
+    """`${with_suffix:${a.path},.yaml}`: a sibling file's path, so a config can name a derived
+    file explicitly (and `files:` can hash it) instead of a stage guessing it."""
+    if not omegaconf.has_resolver("with_suffix"):
+        omegaconf.register_new_resolver("with_suffix", lambda path, suffix: str(Path(str(path)).with_suffix(str(suffix))))
 
 
 def expand_sweep(overrides: list[str]) -> list[list[str]]:

@@ -129,6 +129,7 @@ class StageContext:
         self._executor_factory = executor_factory
         self._executor: Executor | None = None
         self.substeps_used: list[str] = []
+        self.loaded_modules: set[str] = set()  # modules ctx.map workers loaded (closure check)
 
     # ---- files ---------------------------------------------------------------------------
     def input(self, dep: str) -> Path:
@@ -162,7 +163,10 @@ class StageContext:
         items = list(items)
         if self._executor is None:
             self._executor = self._executor_factory()
-        return self._executor.map(fn, items, desc=desc or getattr(fn, "__name__", "map"), log=self.log)
+        try:
+            return self._executor.map(fn, items, desc=desc or getattr(fn, "__name__", "map"), log=self.log)
+        finally:
+            self.loaded_modules |= self._executor.loaded_modules
 
     def progress(self, iterable: Iterable, total: int | None = None, desc: str | None = None):
         return _progress(iterable, total=total, desc=desc, log=self.log)

@@ -36,6 +36,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Callable
 
+from singer.pipeline.closure import Closure, ImportCache, Resolver, distribution_versions, loaded_project_modules, trace
 from singer.pipeline.config import ConfigView, compose_config, declared_tree, get_path, hydra_value, restrict
 from singer.pipeline.errors import PipelineError, is_bad_input
 from singer.pipeline.schema import load_schema, validate_config
@@ -43,7 +44,7 @@ from singer.pipeline.spec import PipelineSpec, Stage, load_spec, split_dep
 from singer.store import Store, sha256_json
 from singer.store.fsutil import remove_tree
 
-FORMAT_VERSION = 1
+FORMAT_VERSION = 2  # 2: traced code closures and file-valued params enter the key
 _PACKAGES = [
     "numpy", "scipy", "torch", "pyarrow", "hydra-core", "omegaconf", "numba", "ray",
     "safetensors", "opencv-python-headless", "ompl", "casadi", "transformers", "mcap", "tqdm", "pyyaml",
@@ -167,16 +168,84 @@ class Project:
                 raise PipelineError(f"pipeline.yaml: stage '{stage.name}': foreach overrides may not change `seed`")
             self.stage_configs[stage.name] = cfg
         self.executor_config = dict(self.config.get("executor") or {})
+        engine_cfg = self.config.get("engine") or {}
+        self.strict_env = bool(engine_cfg.get("strict_env", False)) if isinstance(engine_cfg, dict) else False
         self._code_memo: dict[str, dict[str, str]] = {}
+        self._closure_memo: dict[tuple, Closure] = {}
+        self._file_memo: dict[str, str] = {}
+        self.resolver = Resolver(self.root)
+        self.import_cache = ImportCache(self.store.cache / "imports.json")
 
     # ---- keys ----------------------------------------------------------------------------
-    def code_hashes(self, stage: Stage) -> dict[str, str]:
-        out: dict[str, str] = {}
+    def closure(self, stage: Stage) -> Closure:
+        """The stage's traced code closure: its run module's imports, and those of `code:` .py files."""
+        memo_key = (stage.run, tuple(stage.code))
+        found = self._closure_memo.get(memo_key)
+        if found is None:
+            module = stage.run.split(":", 1)[0]
+            if self.resolver.file_of(module) is None:
+                raise PipelineError(f"pipeline.yaml: stage '{stage.name}': run module '{module}' is not a Python file "
+                                    f"of the project ({self.root})")
+            extra_py = [self.root / rel for rel in self._extra_code(stage) if rel.endswith(".py")]
+            found = trace(self.resolver, self.import_cache, [module], extra_py)
+            self._closure_memo[memo_key] = found
+        return found
+
+    def _extra_code(self, stage: Stage) -> list[str]:
+        out: list[str] = []
         for rel in stage.code:
             if rel not in self._code_memo:
                 self._code_memo[rel] = self._hash_code_path(rel)
+            out.extend(self._code_memo[rel])
+        return out
+
+    def code_hashes(self, stage: Stage) -> dict[str, str]:
+        """{relpath: sha256} of the traced closure plus the stage's extra `code:` files."""
+        self._extra_code(stage)
+        out: dict[str, str] = {}
+        for rel in stage.code:
             out.update(self._code_memo[rel])
+        cache = self.store.stat_cache
+        for rel in self.closure(stage).files:
+            if rel not in out:
+                out[rel] = cache.hash(self.root / rel)
         return dict(sorted(out.items()))
+
+    def file_params(self, stage: Stage) -> dict[str, dict | None]:
+        """{dotted key: {"path", "hash"}} for the stage's `files:` (None where the value is null)."""
+        cfg = self.stage_configs[stage.name]
+        out: dict[str, dict | None] = {}
+        for dotted in stage.files:
+            value = get_path(cfg, dotted)
+            if value is None:
+                out[dotted] = None
+                continue
+            if not isinstance(value, str) or not value:
+                raise PipelineError(f"config: {dotted} = {value!r}: expected a file or folder path (stage '{stage.name}' "
+                                    f"lists it in `files:`)")
+            path = os.path.abspath(os.path.expanduser(value))
+            if path not in self._file_memo:
+                self._file_memo[path] = self._hash_file_param(dotted, path)
+            out[dotted] = {"path": path, "hash": self._file_memo[path]}
+        return out
+
+    def _hash_file_param(self, dotted: str, path: str) -> str:
+        cache = self.store.stat_cache
+        if os.path.isfile(path):
+            return cache.hash(path)
+        if os.path.isdir(path):
+            tree: dict[str, str] = {}
+            for dirpath, dirnames, filenames in os.walk(path):
+                dirnames.sort()
+                for name in sorted(filenames):
+                    full = os.path.join(dirpath, name)
+                    tree[Path(os.path.relpath(full, path)).as_posix()] = cache.hash(full)
+            return sha256_json({"tree": tree})
+        raise PipelineError(f"config: {dotted} = {path!r}: no such file or folder")
+
+    def third_party_versions(self, stage: Stage) -> dict[str, str]:
+        """{distribution: version} of the third-party packages the stage's closure imports."""
+        return distribution_versions(self.closure(stage).third_party)
 
     def _hash_code_path(self, rel: str) -> dict[str, str]:
         path = self.root / rel
@@ -199,7 +268,7 @@ class Project:
         return restrict(self.stage_configs[stage.name], stage.params)
 
     def material(self, stage: Stage, inputs: dict[str, str]) -> dict:
-        return {
+        material = {
             "format": FORMAT_VERSION,
             "stage": stage.base,
             "variant": stage.variant,
@@ -207,9 +276,13 @@ class Project:
             "outs": dict(stage.outs),
             "code": self.code_hashes(stage),
             "params": self.params(stage),
+            "files": {k: (v["hash"] if v else None) for k, v in self.file_params(stage).items()},
             "seed": self.seed,
             "inputs": {dep: inputs[dep] for dep in stage.deps},
         }
+        if self.strict_env:
+            material["env"] = self.third_party_versions(stage)
+        return material
 
     def cfg_view(self, stage: Stage) -> ConfigView:
         paths = list(stage.params) + ["seed"]
@@ -218,6 +291,7 @@ class Project:
 
     def close(self) -> None:
         self.store.stat_cache.save()
+        self.import_cache.save()
 
 
 def key_of(material: dict) -> str:
@@ -232,6 +306,7 @@ class Assessment:
     reasons: list[str]
     key: str | None
     record: dict | None  # the complete record for `key`, when fresh
+    warnings: list[str] = field(default_factory=list)  # e.g. a package version that drifted
 
 
 def _mapping_changes(kind: str, new: dict, old: dict, *, show_values: bool) -> list[str]:
@@ -273,6 +348,15 @@ def diff_reasons(material: dict, previous: dict, unknown_inputs: dict[str, str])
     reasons += _mapping_changes("param", _flatten(material["params"]), _flatten(previous.get("params") or {}),
                                 show_values=True)
     reasons += _mapping_changes("code", material["code"], previous.get("code") or {}, show_values=False)
+    old_files = previous.get("files") or {}
+    for dotted in sorted(set(material["files"]) | set(old_files)):
+        if material["files"].get(dotted) != old_files.get(dotted):
+            if dotted in material["files"] and dotted in old_files and material["files"][dotted] and old_files[dotted]:
+                reasons.append(f"{dotted}: content changed")
+            else:
+                reasons.append(f"file param {dotted} added" if dotted not in old_files else f"file param {dotted} changed")
+    if "env" in material or "env" in previous:
+        reasons += _mapping_changes("package", material.get("env") or {}, previous.get("env") or {}, show_values=True)
     old_inputs = {dep: v.get("hash") for dep, v in (previous.get("inputs") or {}).items()}
     for dep, hash_ in material["inputs"].items():
         if dep in unknown_inputs:
@@ -318,7 +402,7 @@ def assess(project: Project, names: list[str] | None = None, force: set[str] = f
         if name in force:
             reasons.append("forced (--force)")
         if key and name not in force and store.record_complete(record):
-            results[name] = Assessment(name, "fresh", [], key, record)
+            results[name] = Assessment(name, "fresh", [], key, record, environment_drift(record))
             continue
         waiting: dict[str, list[str]] = {}
         for dep, producer in unknown.items():
@@ -340,8 +424,33 @@ def assess(project: Project, names: list[str] | None = None, force: set[str] = f
             state = "stale"
             if not reasons:
                 reasons.append("no run record for this configuration")
-        results[name] = Assessment(name, state, reasons, key, None)
+        results[name] = Assessment(name, state, reasons, key, None, environment_drift(previous) if previous else [])
     return [results[n] for n in selected]
+
+
+_installed_versions: dict[str, str | None] = {}
+
+
+def _installed_version(dist: str) -> str | None:
+    if dist not in _installed_versions:
+        from importlib import metadata
+
+        try:
+            _installed_versions[dist] = metadata.version(dist)
+        except metadata.PackageNotFoundError:
+            _installed_versions[dist] = None
+    return _installed_versions[dist]
+
+
+def environment_drift(record: dict) -> list[str]:
+    """One line per third-party package the stage imported whose installed version is no
+    longer the one its outputs were built with (not in the key unless engine.strict_env)."""
+    lines = []
+    for dist, built in sorted((record.get("packages_used") or {}).items()):
+        now = _installed_version(dist)
+        if now != built:
+            lines.append(f"built with {dist} {built}, now {now or 'not installed'}")
+    return lines
 
 
 # ---- running -----------------------------------------------------------------------------
@@ -354,6 +463,7 @@ class StageResult:
     outputs: dict[str, str] = field(default_factory=dict)  # name -> hash
     error: str | None = None
     bad_input: bool = False
+    out_of_space: bool = False  # the disk filled up: the run stops after this stage
 
     def as_json(self) -> dict:
         return {"stage": self.stage, "status": self.status, "seconds": round(self.seconds, 3), "key": self.key}
@@ -384,26 +494,51 @@ def _stage_logger(name: str, log_file: Path) -> tuple[logging.Logger, logging.Ha
     return logger, file_handler
 
 
-_module_signatures: dict[str, tuple] = {}
+_ENGINE_DIRS = tuple(str(Path(p).resolve().parent) + os.sep for p in (__file__, sys.modules["singer.store"].__file__))
+
+
+def _is_engine_module(module) -> bool:
+    path = getattr(module, "__file__", None)
+    return bool(path) and os.path.realpath(path).startswith(_ENGINE_DIRS)
+
+
+def _forget_project_modules(resolver: Resolver) -> None:
+    """Drop the project's modules (not the engine's) from `sys.modules`, so a stage imports the
+    code as it is on disk now (a sweep member after an edit sees the edit) and its imports can
+    be checked against its closure."""
+    kept = [name for name, module in sys.modules.items() if resolver.is_local(name) and _is_engine_module(module)]
+    keep = set(kept) | {prefix for name in kept for prefix in _package_prefixes(name)}
+    for name in [n for n in sys.modules if resolver.is_local(n) and n not in keep and n != "__main__"]:
+        del sys.modules[name]
+    importlib.invalidate_caches()
+
+
+def _package_prefixes(name: str) -> list[str]:
+    parts = name.split(".")
+    return [".".join(parts[:i]) for i in range(1, len(parts))]
+
+
+def _check_closure(stage: Stage, resolver: Resolver, loaded, closure_files) -> None:
+    """Every project module the stage (or a worker) loaded must lie in its traced closure; a
+    module reached some other way (`importlib.import_module` on a computed name) would leave
+    the key incomplete, so the stage fails instead."""
+    outside = {name: rel for name, rel in loaded_project_modules(resolver, loaded).items() if rel not in closure_files}
+    if outside:
+        listed = ", ".join(f"{name} ({rel})" for name, rel in sorted(outside.items()))
+        raise PipelineError(
+            f"stage '{stage.name}' loaded project module(s) outside its traced code closure: {listed}. They were "
+            f"imported by some means the import tracer cannot see (e.g. importlib.import_module on a computed name), so "
+            f"the cache key would miss them: import them with a plain import statement, or list the files in the "
+            f"stage's `code:` in pipeline.yaml"
+        )
 
 
 def _import_target(stage: Stage) -> Callable:
     module_name, func_name = stage.run.split(":", 1)
-    loaded = sys.modules.get(module_name)
-    if loaded is not None and getattr(loaded, "__file__", None):
-        try:
-            st = os.stat(loaded.__file__)
-            if _module_signatures.get(module_name) != (st.st_mtime_ns, st.st_size):
-                del sys.modules[module_name]  # edited since imported (in-process reruns)
-        except OSError:
-            del sys.modules[module_name]
     try:
         module = importlib.import_module(module_name)
     except Exception as error:
         raise PipelineError(f"pipeline.yaml: stage '{stage.name}': run target '{stage.run}' does not import: {type(error).__name__}: {error}") from error
-    if getattr(module, "__file__", None):
-        st = os.stat(module.__file__)
-        _module_signatures[module_name] = (st.st_mtime_ns, st.st_size)
     fn = getattr(module, func_name, None)
     if not callable(fn):
         raise PipelineError(f"pipeline.yaml: stage '{stage.name}': run target '{stage.run}': module has no function '{func_name}'")
@@ -442,13 +577,18 @@ class Runner:
         results: dict[str, StageResult] = {}
         try:
             for name in order:
+                if any(r.out_of_space for r in results.values()):
+                    results[name] = StageResult(name, "skipped", 0.0, None)
+                    continue
                 result = self._one(spec.stages[name], results, name in forced)
                 results[name] = result
                 if spec.stages[name].publish and result.status in ("ran", "cached"):
                     self._publish(spec.stages[name], result)
                 line = f"{result.stage}  {result.status}  {result.seconds:.2f}s"
                 self.echo(line)
-                if result.error:
+                if result.out_of_space:
+                    self.err(f"singer: stage '{result.stage}': {result.error}")
+                elif result.error:
                     self.err("\n".join("  " + l for l in result.error.rstrip().splitlines()))
         finally:
             self.project.close()
@@ -506,6 +646,7 @@ class Runner:
         error_text = None
         bad_input = False
         error_info = None
+        stage_error: BaseException | None = None
         outputs: dict[str, dict] = {}
         ctx = None
         from singer.pipeline.context import StageContext
@@ -515,6 +656,8 @@ class Runner:
             return make_executor(project.executor_config, project.root)
 
         try:
+            _forget_project_modules(project.resolver)
+            modules_before = set(sys.modules)
             fn = _import_target(stage)
             input_files = {}
             for dep in stage.deps:
@@ -530,6 +673,8 @@ class Runner:
             )
             fn(ctx)
             ctx.close()
+            _check_closure(stage, project.resolver, (set(sys.modules) - modules_before) | ctx.loaded_modules,
+                           material["code"])
             for name, file_name in stage.outs.items():
                 path = ctx.output_path(name)
                 if not path.is_file():
@@ -549,6 +694,7 @@ class Runner:
                 for leftover in (workdir, log_file, workdir.parent / f"{workdir.name}.in"):
                     remove_tree(leftover)
                 raise
+            stage_error = error
             bad_input = is_bad_input(error)
             tb = "".join(traceback.format_exception(error))
             error_info = {"type": type(error).__name__, "message": str(error), "traceback": tb, "bad_input": bad_input}
@@ -561,42 +707,77 @@ class Runner:
             outputs = {}
         wall = time.perf_counter() - t0
         self._finish_log(logger, file_handler)
-        log_hash = store.put_file(log_file)[0] if log_file.exists() else None
-        env = environment()
-        record = {
-            **material,
-            "key": key,
-            "status": "failed" if error_info else "ok",
-            "outputs": outputs,
-            "inputs": {dep: {"hash": inputs[dep], "key": input_keys[dep]} for dep in stage.deps},
-            "started": started,
-            "ended": _now(),
-            "wall_s": round(wall, 4),
-            "host": env["host"],
-            "platform": env["platform"],
-            "python": env["python"],
-            "packages": env["packages"],
-            "overrides": list(project.overrides),
-            "summary": summary,
-            "log": log_hash,
-            "substeps": list(dict.fromkeys(ctx.substeps_used)) if ctx is not None else [],
-        }
+        out_of_space = error_info is not None and _out_of_space(stage_error)
+        if out_of_space:
+            remove_tree(workdir)  # free what the stage wrote before trying to record the failure
+        try:
+            log_hash = store.put_file(log_file)[0] if log_file.exists() else None
+            env = environment()
+            record = {
+                **material,
+                "key": key,
+                "status": "failed" if error_info else "ok",
+                "outputs": outputs,
+                "inputs": {dep: {"hash": inputs[dep], "key": input_keys[dep]} for dep in stage.deps},
+                "started": started,
+                "ended": _now(),
+                "wall_s": round(wall, 4),
+                "host": env["host"],
+                "platform": env["platform"],
+                "python": env["python"],
+                "packages": env["packages"],
+                "overrides": list(project.overrides),
+                "file_params": project.file_params(stage),
+                "packages_used": material.get("env") or project.third_party_versions(stage),
+                "summary": summary,
+                "log": log_hash,
+                "substeps": list(dict.fromkeys(ctx.substeps_used)) if ctx is not None else [],
+            }
+            if error_info:
+                record["error"] = error_info
+            store.write_record(key, record)
+            if error_info:
+                store.mark_ref_failed(stage.name, key, record["ended"])
+            else:
+                store.update_ref(stage.name, key, record["ended"])
+        except OSError as error:
+            if not _out_of_space(error):
+                raise
+            stage_error, out_of_space, outputs = error, True, {}
+        finally:
+            # Staging never outlives the attempt: a failed or full-disk run leaves nothing behind.
+            for leftover in (workdir, log_file, workdir.parent / f"{workdir.name}.in"):
+                remove_tree(leftover)
+        if out_of_space:
+            where = getattr(stage_error, "filename", None) or store.staging
+            line = (f"no space left on device writing {where} ({_free_space(store.root)} free in {store.root}); "
+                    f"free some space and rerun: finished stages stay cached")
+            return StageResult(stage.name, "failed", wall, key, error=line, out_of_space=True)
         if error_info:
-            record["error"] = error_info
-        store.write_record(key, record)
-        remove_tree(workdir)
-        if ctx is not None:
-            ctx.remove_inputs()
-        if error_info:
-            store.mark_ref_failed(stage.name, key, record["ended"])
             return StageResult(stage.name, "failed", wall, key, error=error_text, bad_input=bad_input)
-        store.update_ref(stage.name, key, record["ended"])
         return StageResult(stage.name, "ran", wall, key, {n: o["hash"] for n, o in outputs.items()})
 
     @staticmethod
     def _finish_log(logger: logging.Logger, handler: logging.Handler) -> None:
         logger.removeHandler(handler)
         handler.close()
+
+
+def _out_of_space(error: BaseException | None) -> bool:
+    import errno
+
+    if not isinstance(error, OSError):
+        return False
+    # Some writers (pyarrow, numpy) raise an OSError without errno but with the C message.
+    return error.errno in (errno.ENOSPC, errno.EDQUOT) or "No space left on device" in str(error)
+
+
+def _free_space(path: Path) -> str:
+    try:
+        free = shutil.disk_usage(path).free
+    except OSError:
+        return "unknown"
+    return f"{free / 2**20:.1f} MiB"
 
 
 def exit_code(results: list[StageResult]) -> int:

@@ -95,12 +95,28 @@ def _note(error: BaseException, index: int, item: Any) -> BaseException:
     return error
 
 
+_worker_seen: set[str] | None = None
+
+
+def _traced_call(fn: Callable, item: Any) -> tuple[Any, list[str]]:
+    """Runs in a pool worker: fn(item), and the modules this worker loaded that it has not
+    reported yet, so the engine can check them against the stage's traced code closure."""
+    global _worker_seen
+    if _worker_seen is None:
+        _worker_seen = set(sys.modules)
+    result = fn(item)
+    new = set(sys.modules) - _worker_seen
+    _worker_seen |= new
+    return result, sorted(new)
+
+
 class Executor:
     kind = "base"
 
     def __init__(self, workers: int, project: Path):
         self.workers = max(1, int(workers))
         self.project = Path(project)
+        self.loaded_modules: set[str] = set()  # modules workers loaded (for the closure check)
 
     def map(self, fn: Callable, items: list, desc: str | None = None, log=None) -> list:
         raise PipelineError(f"executor {self.kind} cannot map")
@@ -149,13 +165,14 @@ class ProcessExecutor(Executor):
         if not items:
             return []
         pool = self._ensure_pool()
-        futures = {pool.submit(fn, item): index for index, item in enumerate(items)}
+        futures = {pool.submit(_traced_call, fn, item): index for index, item in enumerate(items)}
         results: list = [None] * len(items)
         try:
             for future in progress(as_completed(futures), total=len(items), desc=desc, log=log):
                 index = futures[future]
                 try:
-                    results[index] = future.result()
+                    results[index], loaded = future.result()
+                    self.loaded_modules.update(loaded)
                 except Exception as error:
                     raise _note(error, index, items[index])
         except BaseException:
@@ -194,10 +211,11 @@ def _ray_call(project: str, module_name: str, qualname: str, item: Any) -> Any:
         if locations and root not in locations:
             for name in [n for n in sys.modules if n == top or n.startswith(top + ".")]:
                 del sys.modules[name]
+    before = set(sys.modules)  # Ray reuses workers across stages: report what this call loads
     fn: Any = importlib.import_module(module_name)
     for part in qualname.split("."):
         fn = getattr(fn, part)
-    return fn(item)
+    return fn(item), sorted(set(sys.modules) - before)
 
 
 class RayExecutor(Executor):
@@ -253,7 +271,7 @@ class RayExecutor(Executor):
         try:
             for ref in progress(finished(), total=len(items), desc=desc, log=log):
                 try:
-                    ray.get(ref)
+                    self.loaded_modules.update(ray.get(ref)[1])
                 except Exception as error:
                     index = index_of[ref]
                     cause = getattr(error, "cause", None)
@@ -262,7 +280,7 @@ class RayExecutor(Executor):
             for ref in pending:
                 ray.cancel(ref, force=True)
             raise
-        return ray.get(refs)
+        return [result for result, _ in ray.get(refs)]
 
 
 def shutdown_ray() -> None:

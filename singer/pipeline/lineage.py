@@ -26,6 +26,8 @@ def lineage_tree(store: Store, record: dict, seen: set[str] | None = None) -> di
         "params": record.get("params"),
         "seed": record.get("seed"),
         "code": record.get("code"),
+        "files": record.get("file_params") or {},
+        "packages": record.get("packages_used") or {},
         "outputs": record.get("outputs"),
         "started": record.get("started"),
         "ended": record.get("ended"),
@@ -57,6 +59,10 @@ def format_tree(node: dict, indent: str = "") -> list[str]:
     lines.append(f"{pad}seed    {node.get('seed')}")
     for path, digest in (node.get("code") or {}).items():
         lines.append(f"{pad}code    {path}  {digest[:12]}")
+    for dotted, info in (node.get("files") or {}).items():
+        lines.append(f"{pad}file    {dotted}  " + (f"{info['path']}  {info['hash'][:12]}" if info else "null"))
+    if node.get("packages"):
+        lines.append(f"{pad}imports " + ", ".join(f"{d} {v}" for d, v in node["packages"].items()))
     for name, out in (node.get("outputs") or {}).items():
         lines.append(f"{pad}output  {name}  {out['hash'][:12]}  {out.get('file')}  {out.get('size')} B")
     if node.get("summary"):

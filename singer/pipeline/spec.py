@@ -5,8 +5,11 @@ Shape (keys other than these are an error, so a typo never silently disables som
     stages:
       NAME:
         run: module:function        # called as fn(ctx); module imported from the project dir
-        code: [path, ...]           # files or folders (relative to the project) in the key
+        code: [path, ...]           # optional: extra files or folders (relative to the project)
+                                    # in the key; the Python closure of `run` is traced anyway
         params: [dotted.path, ...]  # config subtrees the stage may read (ctx.cfg)
+        files: [dotted.path, ...]   # optional: params whose values name files or folders; their
+                                    # content hashes enter the key (a folder: its sorted tree)
         deps: [stage.out, ...]      # `stage@variant.out`; `${variant}` = this variant;
                                     # `stage@*.out` = that output of every variant
         outs: {name: file.name}     # outputs: name -> file name
@@ -34,7 +37,7 @@ import yaml
 
 from singer.pipeline.errors import PipelineError
 
-STAGE_KEYS = {"run", "code", "params", "deps", "outs", "foreach", "desc", "publish"}
+STAGE_KEYS = {"run", "code", "params", "files", "deps", "outs", "foreach", "desc", "publish"}
 TOP_KEYS = {"stages", "schema"}
 NAME_RE = re.compile(r"^[A-Za-z_][A-Za-z0-9_\-]*$")
 RUN_RE = re.compile(r"^[A-Za-z_][\w.]*:[A-Za-z_]\w*$")
@@ -86,6 +89,7 @@ class Stage:
     run: str
     code: list[str]
     params: list[str]
+    files: list[str]  # params naming files or folders, hashed by content
     deps: list[str]  # resolved: "square.table", "train@small.weights"
     dep_templates: dict[str, str]  # as written -> resolved, for ctx.input lookups
     outs: dict[str, str]
@@ -203,6 +207,11 @@ def load_spec(project: Path, check_imports: bool = True) -> PipelineSpec:
             if not (project / rel).exists():
                 raise _fail(base, f"code path '{rel}' does not exist")
         params = _str_list(base, "params", body.get("params"))
+        files = _str_list(base, "files", body.get("files"))
+        for dotted in files:
+            if not any(dotted == p or dotted.startswith(p + ".") for p in params):
+                raise _fail(base, f"`files` entry '{dotted}' is outside the stage's params ({', '.join(params) or 'none'}), "
+                                  f"so the stage could not read it")
         deps = _str_list(base, "deps", body.get("deps"))
         outs = body.get("outs") or {}
         if not isinstance(outs, dict) or not all(isinstance(k, str) and isinstance(v, str) for k, v in outs.items()):
@@ -249,7 +258,7 @@ def load_spec(project: Path, check_imports: bool = True) -> PipelineSpec:
                 raise _fail(base, "`publish` cannot be used with `foreach`")
         if check_imports:
             _check_run_target(project, base, run)
-        definitions[base] = dict(run=run, code=code, params=params, deps=deps, outs=outs, variants=variants, desc=desc,
+        definitions[base] = dict(run=run, code=code, params=params, files=files, deps=deps, outs=outs, variants=variants, desc=desc,
                                  publish=publish)
 
     # Pass 2: expand variants, resolve deps.
@@ -275,6 +284,7 @@ def load_spec(project: Path, check_imports: bool = True) -> PipelineSpec:
                 run=d["run"],
                 code=d["code"],
                 params=d["params"],
+                files=d["files"],
                 deps=resolved,
                 dep_templates=templates,
                 outs=dict(d["outs"]),

@@ -66,18 +66,18 @@ def test_status_names_the_changed_param(toy, run_statuses):
     assert any("upstream square" in r for r in rows["train@small"].reasons)
 
 
-def test_code_edit_makes_declaring_stages_stale_and_early_cutoff_keeps_the_rest(toy, run_statuses):
+def test_code_edit_makes_every_stage_whose_closure_holds_it_stale(toy, run_statuses):
     run_statuses(toy)
     source = toy / "stages" / "toy.py"
     source.write_text(source.read_text() + "\n# an edit that changes no behaviour\n")
     rows = {a.stage: a for a in assess(Project(toy))}
-    assert rows["make_numbers"].state == "stale"
+    # Every toy stage runs from stages/toy.py, `code:` or not (train declares none): the
+    # closure is traced from the run module, not read from a hand-kept list.
+    assert all(row.state == "stale" for row in rows.values())
     assert "code stages/toy.py changed" in rows["make_numbers"].reasons
+    assert "code stages/toy.py changed" in rows["train@small"].reasons
     statuses = run_statuses(toy)
-    # Stages that declare stages/toy.py re-run; train declares no code and its input bytes
-    # did not change, so it stays cached (early cutoff).
-    assert statuses["make_numbers"] == statuses["square"] == statuses["compare"] == "ran"
-    assert statuses["train@small"] == statuses["train@large"] == "cached"
+    assert set(statuses.values()) == {"ran"}
 
 
 def test_early_cutoff_same_bytes_leave_downstream_cached(toy, calls, run_statuses):

@@ -1,0 +1,221 @@
+"""Traced code closures: which project files a stage's key must cover.
+
+A stage's closure is every project-local Python file reachable by imports from its `run`
+module (and from any `.py` file listed in its `code:`): an AST walk that sees imports at
+any depth, inside functions too, relative imports, and `importlib.import_module("literal")`.
+A name is project-local when its top-level package or module lies in the project root;
+third-party and standard-library modules end the walk there (the third-party top-level
+names are kept, so the engine can record and compare their versions).
+
+Importing `a.b.c` runs `a/__init__.py` and `a/b/__init__.py` too, so every package on the
+way is in the closure. `from a.b import c` adds `a/b/c.py` when `c` is a submodule.
+
+Parsing is cached per file by stat signature (`ImportCache`), so a no-op run parses nothing.
+
+`loaded_project_modules` is the runtime half: given the names in `sys.modules`, it returns
+the project-local ones with their files, so the engine can check that what a stage really
+loaded lies inside its traced closure.
+"""
+
+from __future__ import annotations
+
+import ast
+import json
+import os
+import sys
+from dataclasses import dataclass
+from pathlib import Path
+
+from singer.store.fsutil import atomic_write_text
+
+IMPORT_CACHE_VERSION = 1
+_STDLIB = frozenset(sys.stdlib_module_names) | {"__future__", "__main__"}
+
+
+@dataclass(frozen=True)
+class Closure:
+    files: tuple[str, ...]  # project-relative posix paths, sorted
+    third_party: tuple[str, ...]  # top-level module names outside the project and stdlib, sorted
+
+
+class ImportCache:
+    """Persistent map from a source file's stat signature to the module names it imports."""
+
+    def __init__(self, path: Path | None):
+        self.path = path
+        self._entries: dict[str, list] = {}
+        self._dirty = False
+        if path is not None:
+            try:
+                data = json.loads(path.read_text())
+                if data.get("v") == IMPORT_CACHE_VERSION:
+                    self._entries = data["files"]
+            except (OSError, ValueError, KeyError, AttributeError):
+                self._entries = {}
+
+    def imports(self, path: Path, module: str, is_package: bool) -> list[str]:
+        absolute = os.path.abspath(path)
+        st = os.stat(absolute)
+        signature = [st.st_ino, st.st_mtime_ns, st.st_ctime_ns, st.st_size, module]
+        entry = self._entries.get(absolute)
+        if entry is not None and entry[:5] == signature:
+            return entry[5]
+        names = imported_names(Path(absolute).read_bytes(), module, is_package, absolute)
+        self._entries[absolute] = signature + [names]
+        self._dirty = True
+        return names
+
+    def save(self) -> None:
+        if self._dirty and self.path is not None:
+            self.path.parent.mkdir(parents=True, exist_ok=True)
+            atomic_write_text(self.path, json.dumps({"v": IMPORT_CACHE_VERSION, "files": self._entries},
+                                                    separators=(",", ":")))
+            self._dirty = False
+
+
+def _prefixes(dotted: str) -> list[str]:
+    parts = dotted.split(".")
+    return [".".join(parts[: i + 1]) for i in range(len(parts))]
+
+
+def imported_names(source: bytes, module: str, is_package: bool, filename: str = "<source>") -> list[str]:
+    """Absolute module names a file may import (packages on the way included; a `from x
+    import y` contributes `x.y`, which resolution later keeps only if it is a module)."""
+    from singer.pipeline.errors import PipelineError
+
+    try:
+        tree = ast.parse(source, filename=filename)
+    except SyntaxError as error:
+        raise PipelineError(f"code closure: cannot parse {filename}: {error.msg} (line {error.lineno})") from None
+    package = module if is_package else module.rpartition(".")[0]
+    names: set[str] = set()
+    for node in ast.walk(tree):
+        if isinstance(node, ast.Import):
+            for alias in node.names:
+                names.update(_prefixes(alias.name))
+        elif isinstance(node, ast.ImportFrom):
+            if node.level:
+                base_parts = package.split(".") if package else []
+                if node.level > 1:
+                    base_parts = base_parts[: len(base_parts) - (node.level - 1)]
+                base = ".".join(base_parts + ([node.module] if node.module else []))
+            else:
+                base = node.module or ""
+            if base:
+                names.update(_prefixes(base))
+            for alias in node.names:
+                if alias.name != "*":
+                    names.add(f"{base}.{alias.name}" if base else alias.name)
+        elif isinstance(node, ast.Call) and node.args and isinstance(node.args[0], ast.Constant) \
+                and isinstance(node.args[0].value, str):
+            func = node.func
+            name = func.attr if isinstance(func, ast.Attribute) else func.id if isinstance(func, ast.Name) else None
+            if name in ("import_module", "__import__") and node.args[0].value and not node.args[0].value.startswith("."):
+                names.update(_prefixes(node.args[0].value))
+    return sorted(names)
+
+
+class Resolver:
+    """Module names -> files under one project root (memoized stat look-ups)."""
+
+    def __init__(self, root: Path):
+        self.root = Path(root)
+        self._local_top: dict[str, bool] = {}
+        self._files: dict[str, tuple[Path, bool] | None] = {}
+
+    def is_local(self, name: str) -> bool:
+        top = name.partition(".")[0]
+        found = self._local_top.get(top)
+        if found is None:
+            found = (self.root / top).is_dir() or (self.root / f"{top}.py").is_file()
+            self._local_top[top] = found
+        return found
+
+    def file_of(self, name: str) -> tuple[Path, bool] | None:
+        """(file, is_package) for a project-local module name, or None (not a module here)."""
+        if name in self._files:
+            return self._files[name]
+        found = None
+        if self.is_local(name):
+            base = self.root.joinpath(*name.split("."))
+            if (base / "__init__.py").is_file():
+                found = (base / "__init__.py", True)
+            elif base.with_name(base.name + ".py").is_file():
+                found = (base.with_name(base.name + ".py"), False)
+        self._files[name] = found
+        return found
+
+    def relpath(self, path: Path) -> str:
+        return path.relative_to(self.root).as_posix()
+
+
+def trace(resolver: Resolver, cache: ImportCache, roots: list[str], extra_files: list[Path] = ()) -> Closure:
+    """The closure of module names `roots` plus the imports of `extra_files` (project files)."""
+    files: set[str] = set()
+    third_party: set[str] = set()
+    queue: list[tuple[str, Path, bool]] = []
+    seen: set[str] = set()
+
+    def visit(name: str) -> None:
+        if name in seen:
+            return
+        seen.add(name)
+        if not resolver.is_local(name):
+            top = name.partition(".")[0]
+            if top and top not in _STDLIB:
+                third_party.add(top)
+            return
+        found = resolver.file_of(name)
+        if found is not None:
+            queue.append((name, *found))
+
+    for name in roots:
+        for prefix in _prefixes(name):
+            visit(prefix)
+    for path in extra_files:
+        rel = resolver.relpath(path)
+        module = rel[:-3].replace("/", ".")
+        is_package = module.endswith(".__init__")
+        queue.append((module.removesuffix(".__init__"), path, is_package))
+    while queue:
+        name, path, is_package = queue.pop()
+        rel = resolver.relpath(path)
+        if rel in files:
+            continue
+        files.add(rel)
+        for imported in cache.imports(path, name, is_package):
+            visit(imported)
+    return Closure(tuple(sorted(files)), tuple(sorted(third_party)))
+
+
+def loaded_project_modules(resolver: Resolver, names) -> dict[str, str]:
+    """{module name: project-relative file} for the project-local names among `names`."""
+    out: dict[str, str] = {}
+    for name in names:
+        if not resolver.is_local(name):
+            continue
+        found = resolver.file_of(name)
+        if found is not None:
+            out[name] = resolver.relpath(found[0])
+    return out
+
+
+_provided: dict | None = None
+
+
+def distribution_versions(top_level_names) -> dict[str, str]:
+    """{distribution: version} of the installed distributions providing these top-level modules."""
+    from importlib import metadata
+
+    global _provided
+    if _provided is None:  # scanning every installed distribution takes ~0.25 s: once per process
+        _provided = metadata.packages_distributions()
+    provided = _provided
+    out: dict[str, str] = {}
+    for name in top_level_names:
+        for dist in provided.get(name, ()):
+            try:
+                out[dist] = metadata.version(dist)
+            except metadata.PackageNotFoundError:
+                continue
+    return dict(sorted(out.items()))

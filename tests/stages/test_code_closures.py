@@ -1,0 +1,68 @@
+"""The repository's own pipeline: a code edit makes exactly the stages whose traced closure
+holds the file stale, with the file named in the reason."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import pytest
+
+from singer.pipeline.engine import Project, diff_reasons
+from singer.pipeline.scratch import scratch_project
+
+REPO = Path(__file__).resolve().parents[2]
+EDITED = ["stages/rollouts.py", "stages/augment.py", "singer/sim/dynamics.py", "singer/sim/frames.py"]
+
+
+@pytest.fixture
+def copy(tmp_path) -> Path:
+    # singer/ is copied, not linked: the test edits library files.
+    return scratch_project(REPO, tmp_path / "project", copy=("pipeline.yaml", "conf", "stages", "singer"))
+
+
+def _materials(root: Path) -> dict[str, dict]:
+    project = Project(root, ["profile=tiny"])
+    out = {}
+    for name, stage in project.spec.stages.items():
+        out[name] = project.material(stage, {dep: "0" * 64 for dep in stage.deps})
+        out[name]["closure"] = project.closure(stage).files
+    project.close()
+    return out
+
+
+@pytest.mark.parametrize("rel", EDITED)
+def test_an_edit_makes_exactly_the_stages_whose_closure_holds_the_file_stale(copy, rel):
+    before = _materials(copy)
+    holders = {name for name, m in before.items() if rel in m["closure"]}
+    assert holders, f"no stage's closure holds {rel}"
+    path = copy / rel
+    path.write_text(path.read_text() + "\n# an edit that changes no behaviour\n")
+    after = _materials(copy)
+    changed = {name for name in before if before[name]["code"] != after[name]["code"]}
+    assert changed == holders
+    for name in holders:
+        previous = {k: v for k, v in before[name].items() if k != "inputs"}
+        previous["inputs"] = {dep: {"hash": h} for dep, h in before[name]["inputs"].items()}
+        assert f"code {rel} changed" in diff_reasons(after[name], previous, {})
+
+
+def test_the_rollout_glue_is_in_the_closure_of_every_stage_that_flies_a_policy(copy):
+    closures = {name: m["closure"] for name, m in _materials(copy).items()}
+    for name in ("dagger@plain", "dagger@centroid", "failures", "evaluate"):
+        assert "stages/rollouts.py" in closures[name], name
+    assert "stages/rollouts.py" not in closures["scene"]
+    for name, files in closures.items():
+        assert "singer/pipeline/engine.py" not in files, name  # stages do not import the engine
+
+
+def test_a_comment_edit_outside_every_closure_makes_nothing_stale(copy):
+    before = _materials(copy)
+    inside = set().union(*(m["closure"] for m in before.values()))
+    outside = sorted(p.relative_to(copy).as_posix() for p in (copy / "singer").rglob("*.py")
+                     if p.relative_to(copy).as_posix() not in inside)
+    assert "singer/cli.py" in outside
+    for rel in outside:
+        path = copy / rel
+        path.write_text(path.read_text() + "\n# a comment\n")
+    after = _materials(copy)
+    assert all(before[name]["code"] == after[name]["code"] for name in before)
