@@ -2,11 +2,13 @@
 
 import json
 import os
+import re
 import subprocess
 import sys
 from pathlib import Path
 
 import pytest
+import yaml
 
 
 def singer(project: Path, *args: str, check: bool = True) -> subprocess.CompletedProcess:
@@ -16,6 +18,59 @@ def singer(project: Path, *args: str, check: bool = True) -> subprocess.Complete
     if check and proc.returncode != 0:
         raise AssertionError(f"singer {' '.join(args)} exited {proc.returncode}\n{proc.stdout}\n{proc.stderr[-4000:]}")
     return proc
+
+
+def pipeline_stages(project: Path) -> dict[str, set[str]]:
+    """Every stage of the project's pipeline.yaml (foreach expanded to name@variant) -> the
+    stages it depends on directly."""
+    # `${variant}` would end a YAML flow list; hide its braces from the parser.
+    spec = yaml.safe_load((project / "pipeline.yaml").read_text().replace("${variant}", "__VARIANT__"))["stages"]
+    variants = {name: list(body.get("foreach") or []) for name, body in spec.items()}
+    stages = {}
+    for name, body in spec.items():
+        for variant in variants[name] or [None]:
+            producers = set()
+            for dep in body.get("deps", []):
+                producer = dep.replace("__VARIANT__", variant or "").rsplit(".", 1)[0]
+                if producer.endswith("@*"):
+                    producers |= {f"{producer[:-2]}@{v}" for v in variants[producer[:-2]]}
+                else:
+                    producers.add(producer)
+            stages[name if variant is None else f"{name}@{variant}"] = producers
+    return stages
+
+
+def report_outs(project: Path) -> dict[str, str]:
+    text = (project / "pipeline.yaml").read_text().replace("${variant}", "__VARIANT__")
+    return yaml.safe_load(text)["stages"]["report"]["outs"]
+
+
+def upstream_of(stage: str, stages: dict[str, set[str]]) -> set[str]:
+    found, todo = set(), [stage]
+    while todo:
+        for dep in stages[todo.pop()]:
+            if dep not in found:
+                found.add(dep)
+                todo.append(dep)
+    return found
+
+
+def markdown_tables(text: str) -> list[tuple[list[str], list[list[str]]]]:
+    """(header cells, data rows) of every pipe table in `text`."""
+    tables, block = [], []
+    for line in text.splitlines() + [""]:
+        if line.startswith("|"):
+            block.append([cell.strip() for cell in line.strip().strip("|").split("|")])
+        elif block:
+            tables.append((block[0], block[2:]))
+            assert all(re.fullmatch(r":?-+:?", c) for c in block[1]), f"table without a separator row: {block[:2]}"
+            block = []
+    return tables
+
+
+# A cell that is a number: "3", "0.2288", "~20.0%", "3.30 m", "0.0% [0.0, 56.1]", "0.2233 (1)", "0 (n/a)".
+NUMERIC_CELL = re.compile(r"~?-?\d+(?:\.\d+)?(?:%| m)?(?: \[[^\]]+\])?(?: \([^)]+\))?")
+PERCENT_CI = re.compile(r"(-?\d+(?:\.\d+)?)% \[(-?\d+(?:\.\d+)?), (-?\d+(?:\.\d+)?)\]")
 
 
 @pytest.fixture(scope="module")
@@ -37,21 +92,77 @@ def test_every_stage_runs_and_writes_its_artifacts(tiny_run):
     assert episodes["rows"] > 0 and "outcome" in episodes["columns"]
 
 
-def test_report_has_the_papers_tables(tiny_run):
+def test_report_tables_hold_numbers_and_figures_are_drawn(tiny_run):
     project, _ = tiny_run
-    report = (project / "reports" / "latest" / "report.md").read_text()
-    for heading in ("Table 1", "Table 2", "Table 3", "nseen", "racle"):
+    latest = project / "reports" / "latest"
+    report = (latest / "report.md").read_text()
+    for heading in ("## Table 1", "## Table 2", "## Table 3"):
         assert heading in report
-    for png in ("outcomes.png", "dagger_curve.png", "trajectories.png", "heatmaps.png", "failures.png", "bc_loss.png"):
-        assert (project / "reports" / "latest" / png).read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    tables = markdown_tables(report)
+    assert len(tables) >= 8
+    for header, rows in tables:
+        assert rows, f"table {header} has no data rows"
+        for row in rows:
+            assert len(row) == len(header), f"row {row} does not fit header {header}"
+        if header[-1] == "sha256":
+            assert all(re.fullmatch(r"`[0-9a-f]{64}`", row[-1]) for row in rows), rows
+            continue
+        for row in rows:
+            assert any(NUMERIC_CELL.fullmatch(cell) for cell in row), f"row {row} of table {header} holds no number"
+        # Every "p% [lo, hi]" cell is a proportion inside its own Wilson interval.
+        for cell in (c for row in rows for c in row):
+            for p, lo, hi in PERCENT_CI.findall(cell):
+                assert 0.0 <= float(lo) <= float(p) <= float(hi) <= 100.0, cell
+    # The episode counts add up to the rows of evaluate.episodes.
+    counts = next(rows for header, rows in tables if header == ["Policy", "Regime", "Perception", "Episodes"])
+    shown = json.loads(singer(project, "show", "evaluate", "profile=tiny", "--json").stdout)
+    episodes = next(o for o in shown["outputs"] if o["name"] == "episodes")
+    assert sum(int(row[3]) for row in counts) == episodes["rows"] > 0
+
+    import matplotlib.image
+
+    figures = [name for name in report_outs(project).values() if name.endswith(".png")]
+    assert len(figures) >= 6
+    for png in figures:
+        assert f"]({png})" in report, f"report.md does not show {png}"
+        image = matplotlib.image.imread(str(latest / png))
+        assert image.ndim == 3 and min(image.shape[:2]) >= 100, (png, image.shape)
+        rgb = image[..., :3].astype(float)
+        assert rgb.std() > 0.01, f"{png} is a flat fill"
+        assert (rgb.min(axis=2) < 0.95).mean() > 0.01, f"{png} is (nearly) all white"
 
 
-def test_rerun_is_cached_and_lineage_reaches_the_scene(tiny_run):
+def test_rerun_is_cached_and_lineage_reaches_every_upstream_stage(tiny_run):
     project, _ = tiny_run
     again = json.loads(singer(project, "run", "profile=tiny", "--json").stdout)
     assert [r["stage"] for r in again if r["status"] != "cached"] == []
-    lineage = singer(project, "lineage", "report", "profile=tiny", "--json").stdout
-    assert "scene" in lineage and "evaluate" in lineage
+    tree = json.loads(singer(project, "lineage", "report", "profile=tiny", "--json").stdout)["lineage"]
+    keys: dict[str, set[str]] = {}
+
+    def walk(node):
+        keys.setdefault(node["name"], set()).add(node["key"])
+        if node.get("repeated"):  # already expanded elsewhere in the tree
+            return
+        for edge in node["inputs"]:
+            producer, out = edge["dep"].rsplit(".", 1)
+            assert edge["producer"]["name"] == producer
+            if not edge["producer"].get("repeated"):
+                assert edge["producer"]["outputs"][out]["hash"] == edge["hash"], edge["dep"]
+            walk(edge["producer"])
+
+    walk(tree)
+    stages = pipeline_stages(project)
+    upstream = upstream_of("report", stages)
+    assert upstream == set(stages) - {"report"}  # every other stage feeds the report
+    assert set(keys) == upstream | {"report"}
+    # Each stage appears as the very run that produced this pipeline's outputs.
+    run_keys = {r["stage"]: r["key"] for r in again}
+    assert keys == {name: {run_keys[name]} for name in keys}
+    # The report's artifact table names the hashes it was computed from.
+    report = (project / "reports" / "latest" / "report.md").read_text()
+    table = next(rows for header, rows in markdown_tables(report) if header == ["Artifact", "sha256"])
+    inputs = {edge["dep"]: edge["hash"] for edge in tree["inputs"]}
+    assert table and all(inputs[name] == digest.strip("`") for name, digest in table)
 
 
 def test_changing_bc_epochs_reruns_only_bc_and_what_depends_on_it(tiny_run):
