@@ -1,11 +1,20 @@
-"""Render ms/frame at 160x90 and 640x360 with 1 and 2 numba threads.
+"""Render ms/frame with and without frustum culling, and batched rendering ms/frame.
 
 Scene: the embedded room (`singer.sim.room.build_room(0)`) when that module is present,
 else a stand-in of ~40k surface Gaussians (an 8 x 6 x 3 m textured box with clutter); the
-result names which one was used. Poses: a loop of level and tilted views inside the room.
-threads=1 runs the serial kernel builds, threads=2 the OpenMP ones. Each configuration:
-warm-up, then the median over the poses; repeated and the minimum of
-the medians kept, because the machine is shared and load only ever adds time.
+result names which one was used. Poses: drone hovers inside the room's start regions
+("seen" and "unseen" alternately) at 1.0-1.4 m, yaws all around, a little pitch and roll:
+the views a closed-loop episode starts from.
+
+One-frame rendering (`results`): 64x36, 160x90 and 640x360, numba threads 1 (serial kernel
+builds) and 2 (OpenMP ones); per pose the unculled and the culled render run back to back
+(and must give the same image), so load on the shared machine hits both alike. Each
+configuration: warm-up, then the median over the poses; repeated and the minimum of the
+medians kept, because load only ever adds time.
+
+Batched rendering (`batch`): `render_states` of B drones in one call at 64x36 with 2
+threads (parallel over frames), ms per frame for B = 1, 8, 32, 64; minimum over repeats.
+Also the mean fraction of the scene's Gaussians a culled frame projects.
 """
 
 from __future__ import annotations
@@ -21,10 +30,15 @@ from singer.sim.camera import Camera
 from singer.sim.render import SplatRenderer
 from singer.sim.scene import SH_C0, Scene
 
-RESOLUTIONS = ((160, 90), (640, 360))
+RESOLUTIONS = ((64, 36), (160, 90), (640, 360))
 THREADS = (1, 2)
-POSES = 30
+POSES = 32
 REPEATS = 3
+BATCH_SIZES = (1, 8, 32, 64)
+BATCH_RESOLUTION = (64, 36)
+BATCH_THREADS = 2
+BATCH_REPEATS = 5
+OUTPUTS = ("rgb", "depth", "label_weights", "alpha")
 
 
 def surface_scene(num_gaussians: int = 40_000, seed: int = 0) -> Scene:
@@ -66,6 +80,7 @@ def surface_scene(num_gaussians: int = 40_000, seed: int = 0) -> Scene:
         sh=((colour - 0.5) / SH_C0)[:, None, :].astype(np.float32),
         labels=(axis + 1).astype(np.int32), label_names=["wall", "x", "y", "z"],
         bounds=np.stack([lo + 0.3, hi - 0.3]), targets=[], name="surface-standin",
+        start_regions={"seen": np.array([[3.0, 2.2, 0.8], [4.5, 3.2, 1.6]])},
     )
 
 
@@ -77,55 +92,126 @@ def load_scene() -> tuple[Scene, str]:
     return build_room(0), "room build_room(0)"
 
 
-def bench_poses(scene: Scene, count: int = POSES) -> list[np.ndarray]:
-    """Drone states on an ellipse inside the bounds, yawing around, some pitched/rolled."""
-    lo, hi = scene.bounds
-    centre, half = 0.5 * (lo + hi), 0.35 * (hi - lo)
+def bench_poses(scene: Scene, count: int = POSES, seed: int = 0) -> np.ndarray:
+    """(count, 10) hover states in the start regions at 1.0-1.4 m, yaws evenly around the
+    circle (shuffled), pitch and roll of a few degrees."""
+    rng = np.random.default_rng(seed)
+    regions = [np.asarray(r, dtype=np.float64) for r in scene.start_regions.values()] or [scene.bounds]
+    yaws = rng.permutation(np.linspace(-math.pi, math.pi, count, endpoint=False))
     states = []
     for i in range(count):
-        phase = 2 * math.pi * i / count
-        pos = centre + half * np.array([math.cos(phase), math.sin(phase), 0.3 * math.sin(3 * phase)])
-        state = frames.hover_state(pos, yaw=phase + math.pi * (0.5 + 0.3 * math.sin(2 * phase)))
-        tilt = 0.15 * math.sin(5 * phase)
-        state[frames.QUAT] = frames.quat_mul(state[frames.QUAT], [math.cos(tilt / 2), math.sin(tilt / 2) * 0.6,
-                                                                   math.sin(tilt / 2) * 0.8, 0.0])
+        lo, hi = regions[i % len(regions)]
+        pos = rng.uniform(lo, hi)
+        pos[2] = rng.uniform(1.0, 1.4)
+        state = frames.hover_state(pos, yaw=yaws[i])
+        pitch, roll = rng.normal(0.0, 0.05, 2)
+        q = frames.quat_mul(state[frames.QUAT], [math.cos(pitch / 2), 0.0, math.sin(pitch / 2), 0.0])
+        state[frames.QUAT] = frames.quat_mul(q, [math.cos(roll / 2), math.sin(roll / 2), 0.0, 0.0])
         states.append(state)
-    return states
+    return np.stack(states)
 
 
-def time_renderer(renderer: SplatRenderer, states: list[np.ndarray]) -> float:
-    out = renderer.new_frame()
-    renderer.render_state(states[0], out=out)  # JIT compile / load from cache, warm caches
-    times = []
+def time_cull_pairs(renderer: SplatRenderer, states: np.ndarray) -> dict:
+    """Median ms/frame over the poses, unculled and culled back to back per pose; checks the
+    two images are identical; fraction of the Gaussians projected by the culled frames."""
+    plain, culled = renderer.new_frame(), renderer.new_frame()
+    renderer.render_state(states[0], out=plain, cull=False)  # JIT compile / load, warm caches
+    renderer.render_state(states[0], out=culled, cull=True)
+    t_plain, t_cull, projected = [], [], []
+    identical = True
     for state in states:
         t0 = time.perf_counter()
-        renderer.render_state(state, out=out)
-        times.append(time.perf_counter() - t0)
-    return float(np.median(times) * 1e3)
+        renderer.render_state(state, out=plain, cull=False)
+        t1 = time.perf_counter()
+        renderer.render_state(state, out=culled, cull=True)
+        t2 = time.perf_counter()
+        t_plain.append(t1 - t0)
+        t_cull.append(t2 - t1)
+        projected.append(renderer.last_projected)
+        identical &= all(np.array_equal(getattr(plain, k), getattr(culled, k)) for k in OUTPUTS)
+    return {"nocull": float(np.median(t_plain) * 1e3), "cull": float(np.median(t_cull) * 1e3),
+            "projected": float(np.mean(projected)), "identical": bool(identical),
+            "visible_last": renderer.last_visible, "tile_entries_last": renderer.last_tile_entries}
 
 
-def main() -> dict:
-    scene, scene_desc = load_scene()
-    states = bench_poses(scene)
+def bench_one_frame(scene: Scene, states: np.ndarray) -> dict:
     results = {}
     for width, height in RESOLUTIONS:
         camera = Camera.scaled(width, height)
         for threads in THREADS:
             renderer = SplatRenderer(scene, camera, threads=threads)
-            medians = [time_renderer(renderer, states) for _ in range(REPEATS)]
+            runs = [time_cull_pairs(renderer, states) for _ in range(REPEATS)]
+            cull = [r["cull"] for r in runs]
+            nocull = [r["nocull"] for r in runs]
             fresh = SplatRenderer(scene, camera, threads=threads)
             fresh.render_state(states[0])
             t0 = time.perf_counter()
             for state in states[:10]:
                 fresh.render_state(state)  # a new Frame per call, as most callers use it
             results[f"{width}x{height}_threads{threads}"] = {
-                "ms_per_frame": round(min(medians), 3),
-                "ms_per_frame_medians": [round(m, 3) for m in medians],
+                "ms_per_frame": round(min(cull), 3),  # the default renderer (cull=True)
+                "ms_per_frame_nocull": round(min(nocull), 3),
+                "cull_speedup": round(min(nocull) / min(cull), 2),
+                "ms_per_frame_medians": [round(m, 3) for m in cull],
+                "ms_per_frame_nocull_medians": [round(m, 3) for m in nocull],
                 "ms_per_frame_new_frame": round((time.perf_counter() - t0) / 10 * 1e3, 3),
-                "fps": round(1e3 / min(medians), 1),
-                "visible_gaussians_last": renderer.last_visible,
-                "tile_entries_last": renderer.last_tile_entries,
+                "fps": round(1e3 / min(cull), 1),
+                "cull_projected_fraction": round(runs[-1]["projected"] / scene.num_gaussians, 4),
+                "cull_identical": all(r["identical"] for r in runs),
+                "visible_gaussians_last": runs[-1]["visible_last"],
+                "tile_entries_last": runs[-1]["tile_entries_last"],
             }
+    return results
+
+
+def bench_batches(scene: Scene, states: np.ndarray) -> dict:
+    camera = Camera.scaled(*BATCH_RESOLUTION)
+    renderer = SplatRenderer(scene, camera, threads=BATCH_THREADS)
+    serial = SplatRenderer(scene, camera, threads=1)
+    rows = {}
+    for size in BATCH_SIZES:
+        batch_states = states[np.arange(size) % len(states)]
+        out = renderer.new_batch(size)
+        renderer.render_states(batch_states, out=out)  # warm-up
+        best = math.inf
+        for _ in range(BATCH_REPEATS):
+            t0 = time.perf_counter()
+            renderer.render_states(batch_states, out=out)
+            best = min(best, time.perf_counter() - t0)
+        rows[str(size)] = {"ms_per_frame": round(best / size * 1e3, 3), "frames_per_s": round(size / best, 1),
+                           "ms_per_batch": round(best * 1e3, 3)}
+    # Reference points: the same 64 frames one render_state call at a time (serial kernels),
+    # and one batch on one thread.
+    batch_states = states[np.arange(BATCH_SIZES[-1]) % len(states)]
+    frame = serial.new_frame()
+    serial.render_state(batch_states[0], out=frame)
+    best_loop = best_serial = math.inf
+    out = serial.new_batch(len(batch_states))
+    serial.render_states(batch_states, out=out)
+    for _ in range(REPEATS):
+        t0 = time.perf_counter()
+        for state in batch_states:
+            serial.render_state(state, out=frame)
+        t1 = time.perf_counter()
+        serial.render_states(batch_states, out=out)
+        t2 = time.perf_counter()
+        best_loop, best_serial = min(best_loop, t1 - t0), min(best_serial, t2 - t1)
+    same = all(np.array_equal(getattr(out[i], k), getattr(renderer.render_states(batch_states)[i], k))
+               for i in range(len(batch_states)) for k in OUTPUTS)
+    return {
+        "resolution": list(BATCH_RESOLUTION), "threads": BATCH_THREADS, "batches": rows,
+        f"single_frame_loop_threads1_B{len(batch_states)}_ms_per_frame": round(best_loop / len(batch_states) * 1e3, 3),
+        f"batch_threads1_B{len(batch_states)}_ms_per_frame": round(best_serial / len(batch_states) * 1e3, 3),
+        "batch_equals_threads1": bool(same),
+    }
+
+
+def main() -> dict:
+    scene, scene_desc = load_scene()
+    states = bench_poses(scene)
+    results = bench_one_frame(scene, states)
+    batch = bench_batches(scene, states)
+    key = f"{BATCH_RESOLUTION[0]}x{BATCH_RESOLUTION[1]}_threads1"
     return {
         "scene": scene_desc,
         "num_gaussians": scene.num_gaussians,
@@ -135,8 +221,12 @@ def main() -> dict:
         "cpu_count": os.cpu_count(),
         "load_average_1min": round(os.getloadavg()[0], 2),
         "goals_ms": {"160x90": 5.0, "640x360": 40.0},
+        "cull_projected_fraction_mean": results[key]["cull_projected_fraction"],
+        "cull_identical": all(r["cull_identical"] for r in results.values()),
         "results": results,
-        "note": "measured on a shared 2-core machine under load: min over repeats of the median",
+        "batch": batch,
+        "note": "measured on a shared 2-core machine under load: min over repeats of the median "
+                "(one-frame) or of the batch time",
     }
 
 

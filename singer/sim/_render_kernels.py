@@ -1,22 +1,35 @@
 """Numba kernels of the CPU splat renderer (see `singer.sim.render` for the image model).
 
-Three kernels per frame, kept few because each parallel kernel costs seconds to compile the
-first time (they are cached on disk afterwards):
+Per frame:
 
-1. `project_gaussians` (parallel over Gaussians): EWA projection, culling, per-view SH
-   colour, screen rectangle of 16x16 tiles; one packed 16-float record per Gaussian so the
-   compositor touches one cache line per Gaussian.
-2. `bin_gaussians` (serial, cheap): compact the visible Gaussians, LSD radix sort them by
-   depth (stable, so ties keep index order), then count / prefix-sum / fill per-tile id
-   lists in that order, which leaves every tile's list already depth sorted.
+0. `cull_frame` (serial, optional): test the blocks of the scene's spatial index (built once
+   by `singer.sim.render.build_cull_index`) against the view frustum, padded so that no
+   Gaussian the projection would keep is dropped (see `cull_frame`), and write the members
+   of the surviving blocks to a candidate list in ascending Gaussian index, through a
+   bitmap. Without culling the candidates are all Gaussians.
+1. `project_gaussians` (parallel over candidates): EWA projection, culling, per-view SH
+   colour, screen rectangle of 16x16 tiles; one packed 16-float record per candidate (slot k
+   of the candidate list, so the records of a culled frame are packed) so the compositor
+   touches one cache line per Gaussian. The per-Gaussian work is `_project_range`.
+2. `bin_gaussians` (serial, cheap): compact the visible candidates (in candidate order, which
+   is index order), LSD radix sort them by depth (stable, so ties keep index order), then
+   count / prefix-sum / fill per-tile lists in that order, which leaves every tile's list
+   depth sorted. Culling only removes Gaussians that would not be visible, and keeps the
+   others in the same relative order, so the tile lists and hence every composited pixel
+   are bit-for-bit those of the unculled frame.
 3. `composite_tiles` (parallel over tiles): front-to-back compositing, Gaussian-outer and
    row-inner: each tile row a splat can reach (alpha >= 1/255) is one branch-free 16-pixel
    loop that LLVM vectorizes, and a tile stops once all its pixels are saturated.
 
-Both parallel kernels also come as `*_serial` builds (same code, no threading layer) for
+`render_frames` runs steps 0-3 for a batch of cameras, parallel over frames (each frame
+serial on one thread with its own scratch slot, `_render_frame`), for the closed-loop
+simulator's many drones; one-frame renders with one thread use it too.
+
+The parallel kernels also come as `*_serial` builds (same code, no threading layer) for
 one-thread rendering: numba's OpenMP layer cannot run in a process forked after it started,
-and worker pools fork; the serial builds work there and skip the launch cost. The per-tile
-work lives in `_composite_tile`, compiled once and called by both compositing kernels.
+and worker pools fork; the serial builds work there and skip the launch cost. The
+per-Gaussian and per-tile work (`_project_range`, `_composite_tile`) are compiled once and
+called by every kernel, so all paths give the same bits.
 """
 
 from __future__ import annotations
@@ -81,13 +94,18 @@ def _sh_channel(sh, i, ch, degree, x, y, z):
     return max(value + 0.5, 0.0)
 
 
-def _project_gaussians(means, cov3d, opacity, power_min, colors, sh, sh_degree, labels,
-                      r_cw, cam_pos, intrinsics, width, height, near, far,
-                      tiles_x, tiles_y, records, depth, rects, tile_counts):
-    """Project every Gaussian; `tile_counts[i] = 0` marks a culled one.
+@njit(cache=True, fastmath=FASTMATH)
+def _project_range(cands, k0, k1, means, cov3d, opacity, power_min, colors, sh, sh_degree,
+                   labels, r_cw, cam_pos, intrinsics, width, height, near, far,
+                   tiles_x, tiles_y, records, depth, rects, tile_counts):
+    """Project Gaussians i = cands[k], k in [k0, k1), into slot k of the per-frame arrays
+    (`tile_counts[k] = 0` marks a culled one); returns the sum of their tile counts.
 
     intrinsics = (fx, fy, cx, cy). cov3d rows: xx, xy, xz, yy, yz, zz (world frame).
     power_min[i] = ln(1 / (255 opacity)): the exponent below which alpha < 1/255.
+    Every kernel projects through this one function (one call per frame or per chunk, so
+    the per-Gaussian code is the same everywhere). `cull_frame` bounds the visibility
+    test below; keep the two in step.
     """
     fx = intrinsics[0]
     fy = intrinsics[1]
@@ -104,9 +122,10 @@ def _project_gaussians(means, cov3d, opacity, power_min, colors, sh, sh_degree, 
     r20 = r_cw[2, 0]
     r21 = r_cw[2, 1]
     r22 = r_cw[2, 2]
-    n = means.shape[0]
-    for i in prange(n):
-        tile_counts[i] = 0
+    entries = 0
+    for k in range(k0, k1):
+        i = cands[k]
+        tile_counts[k] = 0
         # A Gaussian this faint never reaches alpha 1/255 anywhere.
         if power_min[i] >= 0.0:
             continue
@@ -183,37 +202,53 @@ def _project_gaussians(means, cov3d, opacity, power_min, colors, sh, sh_degree, 
         # Half-extents of the ellipse where alpha can reach 1/255: d^T conic d <= 2 ln(255 o)
         # spans sqrt(2 ln(255 o) * cov_xx) in x. A hair of margin keeps it conservative.
         reach = -2.0 * power_min[i]
-        records[i, R_PX] = px
-        records[i, R_PY] = py
-        records[i, R_CA] = c * inv_det
-        records[i, R_CB] = -b * inv_det
-        records[i, R_CC] = a * inv_det
-        records[i, R_OPACITY] = opacity[i]
-        records[i, R_R] = cr
-        records[i, R_G] = cg
-        records[i, R_B] = cb
-        records[i, R_DEPTH] = tz
-        records[i, R_LABEL] = labels[i]
-        records[i, R_EX] = math.sqrt(reach * a) * 1.0001 + 1e-3
-        records[i, R_EY] = math.sqrt(reach * c) * 1.0001 + 1e-3
-        records[i, R_POWER_MIN] = power_min[i]
-        depth[i] = tz
-        rects[i, 0] = x0
-        rects[i, 1] = y0
-        rects[i, 2] = x1
-        rects[i, 3] = y1
-        tile_counts[i] = count
+        records[k, R_PX] = px
+        records[k, R_PY] = py
+        records[k, R_CA] = c * inv_det
+        records[k, R_CB] = -b * inv_det
+        records[k, R_CC] = a * inv_det
+        records[k, R_OPACITY] = opacity[i]
+        records[k, R_R] = cr
+        records[k, R_G] = cg
+        records[k, R_B] = cb
+        records[k, R_DEPTH] = tz
+        records[k, R_LABEL] = labels[i]
+        records[k, R_EX] = math.sqrt(reach * a) * 1.0001 + 1e-3
+        records[k, R_EY] = math.sqrt(reach * c) * 1.0001 + 1e-3
+        records[k, R_POWER_MIN] = power_min[i]
+        depth[k] = tz
+        rects[k, 0] = x0
+        rects[k, 1] = y0
+        rects[k, 2] = x1
+        rects[k, 3] = y1
+        tile_counts[k] = count
+        entries += count
+    return entries
+
+
+def _project_gaussians(cands, n_cand, n_chunks, means, cov3d, opacity, power_min, colors, sh,
+                       sh_degree, labels, r_cw, cam_pos, intrinsics, width, height, near, far,
+                       tiles_x, tiles_y, records, depth, rects, tile_counts):
+    """Project candidates cands[:n_cand] (ascending Gaussian indices) into slots 0..n_cand-1,
+    in n_chunks contiguous chunks (parallel); returns the number of tile entries."""
+    entries = 0
+    for c in prange(n_chunks):
+        entries += _project_range(cands, c * n_cand // n_chunks, (c + 1) * n_cand // n_chunks,
+                                  means, cov3d, opacity, power_min, colors, sh, sh_degree, labels,
+                                  r_cw, cam_pos, intrinsics, width, height, near, far, tiles_x,
+                                  tiles_y, records, depth, rects, tile_counts)
+    return entries
 
 
 @njit(cache=True)
-def bin_gaussians(tile_counts, rects, depth_bits, tiles_x, visible, scratch, histogram,
+def bin_gaussians(tile_counts, rects, depth_bits, n, tiles_x, visible, scratch, histogram,
                   tile_offsets, tile_cursor, tile_ids):
-    """Fill `tile_ids[tile_offsets[t]:tile_offsets[t+1]]` with tile t's Gaussians, near first.
+    """Fill `tile_ids[tile_offsets[t]:tile_offsets[t+1]]` with tile t's record slots (of the
+    first n), near first.
 
     depth_bits: the float32 depths viewed as uint32 (positive floats order like their bits).
     Returns the number of visible Gaussians.
     """
-    n = tile_counts.shape[0]
     n_visible = 0
     for i in range(n):
         if tile_counts[i] > 0:
@@ -464,5 +499,167 @@ def _renamed(func, suffix):
     return clone
 
 
-project_gaussians = njit(parallel=True, cache=True, fastmath=FASTMATH)(_project_gaussians)
-project_gaussians_serial = njit(cache=True, fastmath=FASTMATH)(_renamed(_project_gaussians, "_serial"))
+project_gaussians = njit(parallel=True, cache=True)(_project_gaussians)
+project_gaussians_serial = njit(cache=True)(_renamed(_project_gaussians, "_serial"))
+
+
+# ---------------------------------------------------------------------------- culling
+# Frustum culling must keep every Gaussian `_project_range` would keep (tile count > 0), so
+# that the culled frame is the unculled one bit for bit. `_project_range` keeps Gaussian i
+# only if near < tz <= far and its screen square [px - r, px + r] (r = ceil(3 sqrt(lam)),
+# lam = mid + sqrt(max(0.1, mid^2 - det)) of the dilated 2D covariance) meets the tile
+# grid: px + r >= 1 and px - r < 16 tiles_x (the getRect rounding), and likewise in y.
+# Bound on r: lam <= |J|^2 s^2 + 0.3 + sqrt(0.1), with s the largest scale of the Gaussian
+# and |J| <= |J|_F = K / tz, K^2 = fx^2 (1 + lim_x^2) + fy^2 (1 + lim_y^2) (x/z, y/z clamped to
+# lim in J); so r tz <= 3 K s + (3 sqrt(0.6163) + 1) tz = 3 K s + 3.3552 tz. Multiplied by
+# tz > 0, px + r >= 1 implies the half-space fx tx + (cx - 1 + 3.3552) tz + 3 K s >= 0 in camera
+# coordinates, and the other three sides alike. The margins below (3.5 tz, 3.003 K s and
+# the tolerances) cover rounding with room to spare.
+CULL_DEPTH_PAD = 3.5
+CULL_SCALE_PAD = 3.003
+CULL_TOL = 1e-7
+
+_DEBRUIJN = 0x03F79D71B4CB0A89
+_DEBRUIJN_TABLE = np.zeros(64, np.int64)
+for _bit in range(64):
+    _DEBRUIJN_TABLE[(((1 << _bit) * _DEBRUIJN) & 0xFFFFFFFFFFFFFFFF) >> 58] = _bit
+del _bit
+
+
+@njit(cache=True)
+def cull_frame(r_cw, cam_pos, intrinsics, width, height, near, far, tiles_x, tiles_y,
+               block_start, block_members, block_centre, block_half, block_scale, bitmap, cands):
+    """Write the Gaussians of the blocks that may be visible to `cands`, ascending; returns
+    how many. Block b holds block_members[block_start[b]:block_start[b+1]] (every
+    Gaussian whose mean lies in the box block_centre[b] +- block_half[b], and whose largest
+    scale is at most block_scale[b]). bitmap: (ceil(N / 64),) uint64, all zero, and left so.
+    """
+    fx = intrinsics[0]
+    fy = intrinsics[1]
+    cx = intrinsics[2]
+    cy = intrinsics[3]
+    lim_x = FOV_CLAMP * 0.5 * width / fx
+    lim_y = FOV_CLAMP * 0.5 * height / fy
+    k_pad = CULL_SCALE_PAD * math.sqrt(fx * fx * (1.0 + lim_x * lim_x) + fy * fy * (1.0 + lim_y * lim_y))
+    # Side half-spaces n . t + k_pad s >= 0 in camera coordinates t, turned into world
+    # normals (n_w = R_wc n = R_cw^T n): left, right, top, bottom; row 4 is the view axis.
+    sides = np.zeros((5, 3))
+    sides[0, 0] = fx
+    sides[0, 2] = cx - 1.0 + CULL_DEPTH_PAD
+    sides[1, 0] = -fx
+    sides[1, 2] = TILE * tiles_x - cx + CULL_DEPTH_PAD
+    sides[2, 1] = fy
+    sides[2, 2] = cy - 1.0 + CULL_DEPTH_PAD
+    sides[3, 1] = -fy
+    sides[3, 2] = TILE * tiles_y - cy + CULL_DEPTH_PAD
+    sides[4, 2] = 1.0
+    planes = np.empty((5, 3))
+    for p in range(5):
+        for j in range(3):
+            planes[p, j] = r_cw[0, j] * sides[p, 0] + r_cw[1, j] * sides[p, 1] + r_cw[2, j] * sides[p, 2]
+    n_blocks = block_start.shape[0] - 1
+    word_lo = bitmap.shape[0]
+    word_hi = 0
+    for b in range(n_blocks):
+        ox = block_centre[b, 0] - cam_pos[0]
+        oy = block_centre[b, 1] - cam_pos[1]
+        oz = block_centre[b, 2] - cam_pos[2]
+        hx = block_half[b, 0]
+        hy = block_half[b, 1]
+        hz = block_half[b, 2]
+        # Depth range of the box along the view axis.
+        zc = planes[4, 0] * ox + planes[4, 1] * oy + planes[4, 2] * oz
+        ze = abs(planes[4, 0]) * hx + abs(planes[4, 1]) * hy + abs(planes[4, 2]) * hz
+        if zc + ze <= near - CULL_TOL or zc - ze > far + CULL_TOL:
+            continue
+        pad = k_pad * block_scale[b] + CULL_TOL
+        inside = True
+        for p in range(4):
+            top = (planes[p, 0] * ox + planes[p, 1] * oy + planes[p, 2] * oz
+                   + abs(planes[p, 0]) * hx + abs(planes[p, 1]) * hy + abs(planes[p, 2]) * hz)
+            if top + pad < 0.0:
+                inside = False
+                break
+        if not inside:
+            continue
+        for m in range(block_start[b], block_start[b + 1]):
+            g = block_members[m]
+            w = g >> 6
+            bitmap[w] |= np.uint64(1) << np.uint64(g & 63)
+            word_lo = min(word_lo, w)
+            word_hi = max(word_hi, w)
+    n = 0
+    for w in range(word_lo, word_hi + 1):
+        word = bitmap[w]
+        if word == 0:
+            continue
+        bitmap[w] = 0
+        base = w * 64
+        while word != 0:
+            low = word & (~word + np.uint64(1))
+            cands[n] = base + _DEBRUIJN_TABLE[(low * np.uint64(_DEBRUIJN)) >> np.uint64(58)]
+            n += 1
+            word ^= low
+    return n
+
+
+# ---------------------------------------------------------------------------- batches
+@njit(cache=True)
+def _render_frame(cull, r_cw, cam_pos, intrinsics, width, height, near, far, tiles_x, tiles_y,
+                  means, cov3d, opacity, power_min, colors, sh, sh_degree, labels, all_ids,
+                  block_start, block_members, block_centre, block_half, block_scale,
+                  background, bitmap, cands, records, depth, depth_bits, rects, tile_counts,
+                  visible, sort_scratch, histogram, tile_offsets, tile_cursor, tile_ids,
+                  acc, row_alive, used, rgb, depth_out, alpha, label_weights, stats):
+    """One whole frame on the calling thread: cull, project, bin, composite every tile.
+    stats = (candidates projected, visible, tile entries). A frame with more tile entries
+    than `tile_ids` holds uses a temporary list (the caller grows its scratch from stats)."""
+    if cull:
+        n_cand = cull_frame(r_cw, cam_pos, intrinsics, width, height, near, far, tiles_x,
+                            tiles_y, block_start, block_members, block_centre, block_half,
+                            block_scale, bitmap, cands)
+        ids = cands
+    else:
+        n_cand = all_ids.shape[0]
+        ids = all_ids
+    entries = _project_range(ids, 0, n_cand, means, cov3d, opacity, power_min, colors, sh,
+                             sh_degree, labels, r_cw, cam_pos, intrinsics, width, height, near,
+                             far, tiles_x, tiles_y, records, depth, rects, tile_counts)
+    if entries > tile_ids.shape[0]:
+        tile_ids = np.empty(entries, np.int32)
+    n_visible = bin_gaussians(tile_counts, rects, depth_bits, n_cand, tiles_x, visible,
+                              sort_scratch, histogram, tile_offsets, tile_cursor, tile_ids)
+    for t in range(tile_offsets.shape[0] - 1):
+        _composite_tile(t, acc, row_alive, used, records, tile_offsets, tile_ids, tiles_x,
+                        background, rgb, depth_out, alpha, label_weights)
+    stats[0] = n_cand
+    stats[1] = n_visible
+    stats[2] = entries
+
+
+def _render_frames(cull, r_cw, cam_pos, intrinsics, width, height, near, far, tiles_x, tiles_y,
+                   means, cov3d, opacity, power_min, colors, sh, sh_degree, labels, all_ids,
+                   block_start, block_members, block_centre, block_half, block_scale,
+                   background, bitmap, cands, records, depth, depth_bits, rects, tile_counts,
+                   visible, sort_scratch, histogram, tile_offsets, tile_cursor, tile_ids,
+                   acc, row_alive, used, rgb, depth_out, alpha, label_weights, stats):
+    """Frames b = 0..B-1 of cameras (r_cw[b], cam_pos[b]) into rgb[b], depth_out[b], alpha[b],
+    label_weights[b], stats[b]. Every scratch array has a leading slot axis (S slots); slot s
+    renders frames s, s + S, s + 2S, ... serially, the slots in parallel (one per thread:
+    call with S = the numba thread count). Each frame is what `_render_frame` gives alone."""
+    n_slots = bitmap.shape[0]
+    n_frames = r_cw.shape[0]
+    for s in prange(n_slots):
+        for b in range(s, n_frames, n_slots):
+            _render_frame(cull, r_cw[b], cam_pos[b], intrinsics, width, height, near, far,
+                          tiles_x, tiles_y, means, cov3d, opacity, power_min, colors, sh,
+                          sh_degree, labels, all_ids, block_start, block_members, block_centre,
+                          block_half, block_scale, background, bitmap[s], cands[s], records[s],
+                          depth[s], depth_bits[s], rects[s], tile_counts[s], visible[s],
+                          sort_scratch[s], histogram[s], tile_offsets[s], tile_cursor[s],
+                          tile_ids[s], acc[s], row_alive[s], used[s], rgb[b], depth_out[b],
+                          alpha[b], label_weights[b], stats[b])
+
+
+render_frames = njit(parallel=True, cache=True)(_render_frames)
+render_frames_serial = njit(cache=True)(_renamed(_render_frames, "_serial"))
