@@ -247,22 +247,31 @@ def bin_gaussians(tile_counts, rects, depth_bits, n, tiles_x, visible, scratch, 
     first n), near first.
 
     depth_bits: the float32 depths viewed as uint32 (positive floats order like their bits).
-    Returns the number of visible Gaussians.
+    visible, scratch: int64 scratch of >= n items. Returns the number of visible Gaussians.
+    The sort moves items (depth bits << 32 | slot), so no pass gathers keys at random, and
+    the tiles are counted in the sequential compaction pass (counts do not depend on order).
     """
+    num_tiles = tile_offsets.shape[0] - 1
+    tile_cursor[:] = 0
     n_visible = 0
     for i in range(n):
         if tile_counts[i] > 0:
-            visible[n_visible] = i
+            visible[n_visible] = (np.int64(depth_bits[i]) << 32) | i
             n_visible += 1
-    # LSD radix sort, 11 bits a pass; a pass where every key shares the digit is skipped
-    # (depths within a room share the exponent, so usually only two passes run).
+            for ty in range(rects[i, 1], rects[i, 3]):
+                row = ty * tiles_x
+                for tx in range(rects[i, 0], rects[i, 2]):
+                    tile_cursor[row + tx] += 1
+    # LSD radix sort on the depth bits, 11 bits a pass, stable (ties keep slot order, which
+    # is index order); a pass where every key shares the digit is skipped (depths within a
+    # room share the exponent, so usually only two passes run).
     src = visible
     dst = scratch
-    for shift in (0, 11, 22):
+    for shift in (32, 43, 54):
         histogram[:] = 0
         for k in range(n_visible):
-            histogram[(depth_bits[src[k]] >> shift) & 2047] += 1
-        if n_visible == 0 or histogram[(depth_bits[src[0]] >> shift) & 2047] == n_visible:
+            histogram[(src[k] >> shift) & 2047] += 1
+        if n_visible == 0 or histogram[(src[0] >> shift) & 2047] == n_visible:
             continue
         total = 0
         for d in range(2048):
@@ -270,19 +279,11 @@ def bin_gaussians(tile_counts, rects, depth_bits, n, tiles_x, visible, scratch, 
             histogram[d] = total
             total += h
         for k in range(n_visible):
-            g = src[k]
-            d = (depth_bits[g] >> shift) & 2047
-            dst[histogram[d]] = g
+            item = src[k]
+            d = (item >> shift) & 2047
+            dst[histogram[d]] = item
             histogram[d] += 1
         src, dst = dst, src
-    num_tiles = tile_offsets.shape[0] - 1
-    tile_cursor[:] = 0
-    for k in range(n_visible):
-        g = src[k]
-        for ty in range(rects[g, 1], rects[g, 3]):
-            row = ty * tiles_x
-            for tx in range(rects[g, 0], rects[g, 2]):
-                tile_cursor[row + tx] += 1
     total = 0
     for t in range(num_tiles):
         tile_offsets[t] = total
@@ -290,7 +291,7 @@ def bin_gaussians(tile_counts, rects, depth_bits, n, tiles_x, visible, scratch, 
         tile_cursor[t] = tile_offsets[t]
     tile_offsets[num_tiles] = total
     for k in range(n_visible):
-        g = src[k]
+        g = src[k] & 0xFFFFFFFF
         for ty in range(rects[g, 1], rects[g, 3]):
             row = ty * tiles_x
             for tx in range(rects[g, 0], rects[g, 2]):

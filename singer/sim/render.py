@@ -384,8 +384,8 @@ class SplatRenderer:
                 "depth": np.zeros((count, m), np.float32),
                 "rects": np.zeros((count, m, 4), np.int32),
                 "tile_counts": np.zeros((count, m), np.int32),
-                "visible": np.zeros((count, m), np.int32),
-                "sort_scratch": np.zeros((count, m), np.int32),
+                "visible": np.zeros((count, m), np.int64),
+                "sort_scratch": np.zeros((count, m), np.int64),
                 "histogram": np.zeros((count, 2048), np.int64),
                 "tile_offsets": np.zeros((count, self._num_tiles + 1), np.int64),
                 "tile_cursor": np.zeros((count, self._num_tiles), np.int64),
@@ -500,8 +500,9 @@ class SplatRenderer:
         r_cw = np.ascontiguousarray(np.swapaxes(r_wc, 1, 2))
         import numba
 
-        threads = numba.get_num_threads() if self.threads is None else self.threads
-        slots = min(threads, b)
+        # One frame or one thread: the serial build, which never starts numba's threading layer.
+        slots = 1 if b == 1 or self.threads == 1 else min(
+            numba.get_num_threads() if self.threads is None else self.threads, b)
         if slots == 1:
             self._render_slots(cull, r_cw, cam_pos, target.rgb, target.depth, target.alpha,
                                target.label_weights, target.stats, 1)
