@@ -266,13 +266,13 @@ def test_reused_output_threads_and_render_state_agree(small_camera):
     renderer.render(ORIGIN, LOOK_X, out=out)  # fill with another view first
     again = renderer.render(cam_pos, r_wc, out=out)
     assert again is out
-    # threads=1 runs the serial build of the kernels: same maths, compiled separately, so
-    # equal up to float rounding; the same build is bit-for-bit repeatable.
+    # threads=1 runs the serial (batch) build of the kernels; every build calls the same
+    # per-Gaussian and per-tile functions, so the bits are the same too.
     single = SplatRenderer(scene, small_camera, threads=1)
     single_frame = single.render(cam_pos, r_wc)
     for name in ("rgb", "depth", "alpha", "label_weights"):
         assert np.array_equal(getattr(first, name), getattr(again, name))
-        np.testing.assert_allclose(getattr(single_frame, name), getattr(first, name), atol=1e-5)
+        assert np.array_equal(getattr(single_frame, name), getattr(first, name))
     assert np.array_equal(single.render(cam_pos, r_wc).rgb, single_frame.rgb)
 
 

@@ -310,7 +310,7 @@ def test_batch_frames_equal_single_renders(room, threads):
 
 
 def test_batch_of_large_splats_grows_its_tile_lists():
-    scene = random_scene(3, 400)
+    scene = random_scene(3, 400, sh_degree=3)  # view-dependent colour in the batch kernel too
     scene.log_scales[:] = np.log(np.random.default_rng(0).uniform(0.3, 1.0, (400, 3))).astype(np.float32)
     cam = Camera.scaled(64, 40)
     renderer = SplatRenderer(scene, cam, threads=2 if numba.config.NUMBA_NUM_THREADS >= 2 else 1)
