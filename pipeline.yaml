@@ -49,7 +49,7 @@ stages:
       plain: {policy.centroid: false}
       centroid: {policy.centroid: true}
     run: stages.dagger:run
-    params: [dagger, policy, camera, sim, augment, expert.mpc, perception]
+    params: [dagger, policy, camera, sim, rollout, augment, expert.mpc, perception]
     files: [perception.clipseg.path]  # CLIPSeg weights folder, when perception=clipseg
     deps: [bc@${variant}.weights, bc@${variant}.config, scene.ply, scene.meta, scene.field,
            expert.trajectories, augment.samples, heatmaps.heatmaps,
@@ -58,7 +58,7 @@ stages:
 
   failures:
     run: stages.failures:run
-    params: [failures, sim, camera, augment, expert.mpc, perception]
+    params: [failures, sim, rollout, camera, augment, expert.mpc, perception]
     files: [perception.clipseg.path]  # CLIPSeg weights folder, when perception=clipseg
     deps: [dagger@centroid.weights, dagger@centroid.config, scene.ply, scene.meta, scene.field,
            expert.trajectories, perception_train.weights, perception_train.config, perception_train.embeddings]
@@ -75,7 +75,7 @@ stages:
 
   evaluate:
     run: stages.evaluate:run
-    params: [evaluate, sim, camera, perception, expert.mpc, augment]
+    params: [evaluate, sim, rollout, camera, perception, expert.mpc, augment]
     files: [perception.clipseg.path]  # CLIPSeg weights folder, when perception=clipseg
     deps: [scene.ply, scene.meta, scene.field, expert.trajectories, expert.launches,
            failures.hard, perception_train.weights, perception_train.config, perception_train.embeddings,

@@ -25,6 +25,9 @@ sim:
   model_noise_std: 0.0       # std of acceleration noise in the plant
   max_time_s: 24.0           # episode time limit
 
+rollout:
+  batch_size: 32             # drones flown in lockstep per batch; batches are cut from jobs sorted by identity
+
 camera:
   width: 64                  # policy input resolution; renders for the policy use it
   height: 36

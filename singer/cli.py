@@ -164,12 +164,11 @@ def cmd_show(args) -> int:
 
 
 def cmd_export(args) -> int:
-    # TARGET and PATH are the two non-override words, wherever the overrides stand.
-    words = [w for w in args.items + [args.path] if not ("=" in w or w.startswith("~"))]
-    if len(words) != 2:
-        raise PipelineError(f"export needs TARGET and PATH (plus any overrides), got {words or 'neither'}")
-    args.items = [words[0]] + [w for w in args.items + [args.path] if w not in words]
-    args.path = words[1]
+    # `export TARGET PATH OVERRIDE...` too: argparse then hands the last override over as PATH.
+    words = [w for w in args.items if not ("=" in w or w.startswith("~"))]
+    if ("=" in args.path or args.path.startswith("~")) and len(words) == 2:
+        args.items = [w for w in args.items if w != words[1]] + [args.path]
+        args.path = words[1]
     target = _resolve(args)
     outputs = target.outputs()
     dest = Path(args.path)

@@ -62,6 +62,15 @@ class Sim:
 
 
 @dataclass
+class Rollout:
+    """`rollout`: how closed-loop policy flights are batched (dagger, failures, evaluate)."""
+
+    # Drones flown in lockstep per ctx.map item. Batches are cut from the jobs sorted by
+    # identity, so this value (not the worker count) decides which episodes share a batch.
+    batch_size: int = _ge(1)
+
+
+@dataclass
 class Camera:
     """`camera`: render resolutions (policy input, MCAP logging)."""
 
@@ -241,6 +250,7 @@ class Config:
     engine: Engine = field()
     collision: Collision = field()
     sim: Sim = field()
+    rollout: Rollout = field()
     camera: Camera = field()
     expert: Expert = field()
     augment: Augment = field()

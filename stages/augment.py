@@ -12,39 +12,8 @@ import json
 
 import numpy as np
 
-from stages.common import (SampleRows, chunks, fixed_list, load_expert, load_field, load_renderer, load_scene,
-                           read_table, rng_for, world_paths)
-
-
-def references_by_branch(trajectories_path, split: str = "train") -> dict:
-    """branch_id -> (target_id, query, Reference) rebuilt from the expert's trajectories."""
-    from singer.expert.reference import Reference
-
-    table = read_table(trajectories_path)
-    mask = np.asarray(table.column("split").to_pylist()) == split
-    branch = table.column("branch_id").to_numpy()[mask]
-    target = table.column("target_id").to_numpy()[mask]
-    query = np.asarray(table.column("query").to_pylist())[mask]
-    t = table.column("t_s").to_numpy()[mask]
-    rx = fixed_list(table, "ref_state")[mask]
-    ru = fixed_list(table, "ref_input")[mask]
-    out = {}
-    for b in np.unique(branch):
-        m = branch == b
-        out[int(b)] = (int(target[m][0]), str(query[m][0]), Reference(t=t[m], x=rx[m], u=ru[m]))
-    return out
-
-
-def perturbed_start(ref_x0: np.ndarray, rng: np.random.Generator, cfg: dict) -> np.ndarray:
-    """Start-state perturbation of the facts file: +-pos, +-vel, +-per quaternion component."""
-    from singer.sim import frames
-
-    x = np.array(ref_x0, dtype=np.float64)
-    x[frames.POS] += rng.uniform(-cfg["pos_m"], cfg["pos_m"], 3)
-    x[frames.VEL] += rng.uniform(-cfg["vel_mps"], cfg["vel_mps"], 3)
-    q = x[frames.QUAT] + rng.uniform(-cfg["quat"], cfg["quat"], 4)
-    x[frames.QUAT] = frames.quat_normalize(q)
-    return x
+from singer.learn.jobs import perturbed_start, references_by_branch
+from stages.common import SampleRows, chunks, load_expert, load_field, load_renderer, load_scene, rng_for, world_paths
 
 
 def augment_rollout(job: dict) -> dict:

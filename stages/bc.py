@@ -6,24 +6,8 @@ and training streams from the Parquet tables so memory does not grow with the da
 
 from __future__ import annotations
 
+from singer.learn.data import training_streams
 from stages.common import write_table
-
-
-def streams(samples, heatmaps, *, image_kind, image_size, batch_size, seed, train_ids, val_ids, load_images=True,
-            images_once=False):
-    """Factories epoch -> batches for the train and validation splits.
-
-    images_once: decode images in the first epoch only (the frozen-vision feature cache of
-    DAgger's retraining serves the later epochs by sample id).
-    """
-    from singer.learn.data import ParquetSampleStream
-
-    def make(ids, shuffle):
-        return lambda epoch: ParquetSampleStream(samples, heatmaps, image_kind=image_kind, image_size=image_size,
-                                                 batch_size=batch_size, shuffle=shuffle, seed=seed, epoch=epoch,
-                                                 filter_branch_ids=ids,
-                                                 load_images=load_images and (epoch == 1 or not images_once))
-    return make(train_ids, True), make(val_ids, False)
 
 
 def curve_logger(ctx, phase: str):
@@ -52,10 +36,10 @@ def run(ctx):
     model = SVNet(SVNetConfig(image_size=image_size, image_kind=str(pol.image_kind), centroid=bool(pol.centroid)))
     common = dict(image_kind=str(pol.image_kind), image_size=image_size, batch_size=int(cfg.batch_size),
                   seed=ctx.seed, train_ids=train_ids, val_ids=val_ids)
-    h_train, h_val = streams(samples, heatmaps, load_images=False, **common)
+    h_train, h_val = training_streams(samples, heatmaps, load_images=False, **common)
     curves = train_history_net(model, h_train, h_val, int(cfg.history_epochs), progress=curve_logger(ctx, "history"),
                                seed=ctx.seed)
-    c_train, c_val = streams(samples, heatmaps, **common)
+    c_train, c_val = training_streams(samples, heatmaps, **common)
     _, command_curves = train_command(model, c_train, c_val, epochs=int(cfg.epochs), lr=float(cfg.lr),
                                       progress=curve_logger(ctx, "command"), seed=ctx.seed)
     curves += command_curves

@@ -1,29 +1,21 @@
-"""Helpers every stage shares: seeds from identities, Parquet I/O, per-process world caches.
+"""Helpers every stage shares: Parquet I/O, the paths of the world inputs, row writers.
 
 Worker functions passed to `ctx.map` receive plain paths and numbers, and load the scene,
-distance field and renderer through the caches here, once per worker process.
+distance field and renderer through the library's caches (`singer.learn.world`), once per
+worker process.
 """
 
 from __future__ import annotations
 
-import functools
-import hashlib
-import json
 from pathlib import Path
 
 import numpy as np
 
+# The world caches and seeding live in the library, so library job code can use them too.
+from singer.learn.world import (derive_seed, load_expert, load_field, load_heatmap_backend, load_renderer,  # noqa: F401
+                                load_scene, rng_for)
+
 ROW_GROUP = 256  # rows per Parquet row group: the unit the training streams read and buffer
-
-
-def derive_seed(*parts) -> int:
-    """A 63-bit seed from the run seed and an item's identity, independent of worker order."""
-    blob = json.dumps([str(p) for p in parts], separators=(",", ":")).encode()
-    return int.from_bytes(hashlib.sha256(blob).digest()[:8], "little") >> 1
-
-
-def rng_for(*parts) -> np.random.Generator:
-    return np.random.default_rng(derive_seed(*parts))
 
 
 def write_table(path: Path, columns: dict, row_group_size: int = ROW_GROUP) -> int:
@@ -58,35 +50,6 @@ def fixed_list(table, name: str, dtype=np.float64) -> np.ndarray:
     return np.array(col.flatten().to_numpy(zero_copy_only=False), dtype=dtype).reshape(-1, width)
 
 
-@functools.lru_cache(maxsize=4)
-def load_scene(ply: str, meta: str):
-    from singer.sim.ply import read_scene
-
-    return read_scene(Path(ply), Path(meta))
-
-
-@functools.lru_cache(maxsize=4)
-def load_field(field_npz: str):
-    from singer.sim.collision import DistanceField
-
-    return DistanceField.load(Path(field_npz))
-
-
-@functools.lru_cache(maxsize=8)
-def load_renderer(ply: str, meta: str, width: int, height: int):
-    from singer.sim.camera import Camera
-    from singer.sim.render import SplatRenderer
-
-    return SplatRenderer(load_scene(ply, meta), Camera.scaled(width, height), threads=1)
-
-
-def load_expert(horizon: int, solver: str):
-    """The process's MPC expert for these settings, built once and reset for a new rollout."""
-    from singer.expert.mpc import get_expert
-
-    return get_expert(horizon=horizon, solver=solver)
-
-
 def world_paths(ctx) -> dict:
     """The scene inputs every simulating stage declares, as strings for worker processes."""
     return {"ply": str(ctx.input("scene.ply")), "meta": str(ctx.input("scene.meta")),
@@ -95,27 +58,6 @@ def world_paths(ctx) -> dict:
 
 def chunks(items: list, size: int) -> list[list]:
     return [items[i:i + size] for i in range(0, len(items), max(1, size))]
-
-
-@functools.lru_cache(maxsize=4)
-def load_heatmap_backend(kind: str, ply: str, meta: str, seg_weights: str | None, seg_config: str | None,
-                         clipseg_path: str | None, embeddings: str | None = None):
-    """The one heatmap code path that training data, DAgger and evaluation all go through.
-
-    `embeddings` (perception_train's text embeddings of the labels and queries) spares each
-    worker process from loading the text model.
-    """
-    from singer.perception.backend import make_heatmap_backend
-    from singer.perception.segmenter import load_segmenter
-    from singer.perception.text import get_text_encoder, load_embeddings
-
-    scene = load_scene(ply, meta)
-    encoder = get_text_encoder()
-    if embeddings:
-        encoder.preload(*load_embeddings(Path(embeddings)))
-    segmenter = load_segmenter(Path(seg_weights), Path(seg_config)) if kind == "learned" else None
-    return make_heatmap_backend(kind, label_names=list(scene.label_names), text_encoder=encoder,
-                                segmenter=segmenter, clipseg_path=clipseg_path)
 
 
 def perception_paths(ctx, kind: str) -> dict:
@@ -127,6 +69,27 @@ def perception_paths(ctx, kind: str) -> dict:
             "seg_config": str(ctx.input("perception_train.config")),
             "clipseg_path": str(clip) if clip else None,
             "embeddings": str(ctx.input("perception_train.embeddings"))}
+
+
+def job_base(ctx, perception_kind: str, weights: str, config: str) -> dict:
+    """The fields every policy job of a stage shares (see singer.learn.jobs.PolicyJob)."""
+    from singer.learn.jobs import PerceptionPaths, PolicyPaths, WorldPaths
+
+    return {"world": WorldPaths(**world_paths(ctx)), "perception": PerceptionPaths(**perception_paths(ctx, perception_kind)),
+            "policy": PolicyPaths(str(weights), str(config)),
+            "image_size": (int(ctx.cfg.camera.width), int(ctx.cfg.camera.height)),
+            "sim": ctx.cfg.sim.to_dict(), "augment": ctx.cfg.augment.to_dict(), "mpc": ctx.cfg.expert.mpc.to_dict()}
+
+
+def fly(ctx, jobs: list, desc: str) -> list[dict]:
+    """Fly policy jobs in fixed batches of `rollout.batch_size` (membership a pure function of
+    the jobs' identities), one `ctx.map` item per batch; results in job order."""
+    from singer.learn.jobs import fly_group, group_jobs, ungroup
+
+    if not jobs:
+        return []
+    groups, indices = group_jobs(jobs, int(ctx.cfg.rollout.batch_size))
+    return ungroup(ctx.map(fly_group, groups, desc=f"{desc} ({len(jobs)} in {len(groups)} batches)"), indices)
 
 
 class SampleRows:

@@ -12,38 +12,10 @@ from __future__ import annotations
 import json
 import shutil
 
-import numpy as np
 
-from stages.augment import references_by_branch
-from stages.bc import streams
-from stages.common import HeatmapRows, SampleRows, perception_paths, world_paths, write_table
-from stages.rollouts import job_base, policy_episode
-
-
-def interleaved_branches(refs: dict) -> list[int]:
-    """Branch ids alternating over targets (first branch of each target, then the second...),
-    so any prefix of the list covers every object evenly."""
-    by_target: dict[int, list[int]] = {}
-    for b in sorted(refs):
-        by_target.setdefault(refs[b][0], []).append(b)
-    lists = [by_target[t] for t in sorted(by_target)]
-    return [lst[k] for k in range(max(map(len, lists))) for lst in lists if k < len(lst)]
-
-
-def rollout_jobs(base: dict, refs: dict, count: int, tag: str, seed: int, round_index: int, label: bool) -> list[dict]:
-    """`count` rollouts over the branches, interleaved across objects and continuing where
-    the previous round stopped (so rounds together visit every branch); identity
-    (seed, tag, round, i) drives each rollout's start and dynamics."""
-    branches = interleaved_branches(refs)
-    offset = round_index * count
-    jobs = []
-    for i in range(count):
-        b = branches[(offset + i) % len(branches)]
-        tid, query, ref = refs[b]
-        jobs.append({**base, "branch_id": b, "target_id": tid, "query": query, "ref_t": ref.t, "ref_x": ref.x,
-                     "ref_u": ref.u, "identity": [seed, tag, round_index, i], "label": label, "keep_images": label,
-                     "beta_identity": [seed, round_index, i]})
-    return jobs
+from singer.learn.data import training_streams
+from singer.learn.jobs import references_by_branch, rollout_jobs
+from stages.common import HeatmapRows, SampleRows, fly, job_base, write_table
 
 
 def outcome_rates(results: list[dict]) -> tuple[float, float]:
@@ -55,8 +27,8 @@ def write_round_data(out_dir, results: list[dict], jobs: list[dict], first_id: i
     """The round's relabeled states as samples + heatmaps tables (the augment/heatmaps schema)."""
     samples, heatmaps = SampleRows(first_id), HeatmapRows()
     for job, res in zip(jobs, results):
-        ids = samples.add_rollout(branch_id=job["branch_id"], rep=-1 - job["identity"][3],  # negative: DAgger
-                                  query=job["query"], target_id=job["target_id"], times=res["times"],
+        ids = samples.add_rollout(branch_id=job.branch_id, rep=-1 - job.identity[3],  # negative: DAgger
+                                  query=job.query, target_id=job.target_id, times=res["times"],
                                   states=res["states"], history=res["history"], expert_cmd=res["expert_cmds"],
                                   mass_factor=res["mass_factor"], thrust_factor=res["thrust_factor"],
                                   images=res["rgb"])
@@ -76,17 +48,16 @@ def run(ctx):
     torch.set_num_threads(2)
     cfg = ctx.cfg.dagger
     image_size = (int(ctx.cfg.camera.width), int(ctx.cfg.camera.height))
-    paths = world_paths(ctx)
-    perception = perception_paths(ctx, str(ctx.cfg.perception.eval_backend))
+    perception = str(ctx.cfg.perception.eval_backend)
     refs = references_by_branch(ctx.input("expert.trajectories"))
     base_samples = [ctx.input("augment.samples")]
     base_heatmaps = [ctx.input("heatmaps.heatmaps")]
     policy = {"weights": str(ctx.input(f"bc@{ctx.variant}.weights")), "config": str(ctx.input(f"bc@{ctx.variant}.config"))}
 
     def validate(policy_paths, round_index):
-        base = job_base(ctx, paths, perception, image_size, policy_paths)
+        base = job_base(ctx, perception, policy_paths["weights"], policy_paths["config"])
         jobs = rollout_jobs(base, refs, int(cfg.val_rollouts), "dagger-val", ctx.seed, 0, label=False)
-        return outcome_rates(ctx.map(policy_episode, jobs, desc=f"round {round_index} validation"))
+        return outcome_rates(fly(ctx, jobs, f"round {round_index} validation"))
 
     val0 = ctx.substep("validate-bc", {"round": 0},
                        lambda out: (out / "val.json").write_text(json.dumps(validate(policy, 0))))
@@ -101,17 +72,17 @@ def run(ctx):
         prev = rounds[-1]
 
         def compute(out, r=r, prev=prev, data_dirs=tuple(data_dirs)):
-            base = job_base(ctx, paths, perception, image_size, prev["weights"])
-            base["beta"] = float(cfg.beta)
-            jobs = rollout_jobs(base, refs, int(cfg.rollouts_per_round), "dagger", ctx.seed, r, label=True)
-            results = ctx.map(policy_episode, jobs, desc=f"round {r} rollouts")
+            base = job_base(ctx, perception, prev["weights"]["weights"], prev["weights"]["config"])
+            jobs = rollout_jobs(base, refs, int(cfg.rollouts_per_round), "dagger", ctx.seed, r, label=True,
+                                beta=float(cfg.beta))
+            results = fly(ctx, jobs, f"round {r} rollouts")
             first_id = prev["samples"] + 10**9 * r  # ids stay unique across rounds
             added = write_round_data(out, results, jobs, first_id)
             samples = base_samples + [d / "samples.parquet" for d in data_dirs] + [out / "samples.parquet"]
             heatmaps = base_heatmaps + [d / "heatmaps.parquet" for d in data_dirs] + [out / "heatmaps.parquet"]
             model = load_policy(prev["weights"]["weights"], prev["weights"]["config"])
             train_ids, val_ids = split_branches(read_branch_ids(base_samples), 0.15, ctx.seed)
-            train, val = streams(samples, heatmaps, image_kind=model.config.image_kind, image_size=image_size,
+            train, val = training_streams(samples, heatmaps, image_kind=model.config.image_kind, image_size=image_size,
                                  batch_size=64, seed=ctx.seed + r, train_ids=train_ids, val_ids=val_ids,
                                  images_once=True)
             _, curves = retrain_command_head(model, train, val, epochs=int(cfg.epochs), lr=float(cfg.lr), seed=ctx.seed + r)

@@ -12,16 +12,17 @@ import json
 
 import numpy as np
 
-from stages.augment import references_by_branch
-from stages.common import perception_paths, world_paths, write_table
-from stages.rollouts import job_base, policy_episode
+from dataclasses import replace
+
+from singer.learn.jobs import job_for, references_by_branch
+from stages.common import fly, job_base, load_scene, world_paths, write_table
 
 TABLE1 = ["bc@plain", "dagger@plain", "bc@centroid", "dagger@centroid"]
 IQL = ["iql@full", "iql@head"]
 
 
 def episode_jobs(base: dict, refs: dict, seen_per_object: int, launches: dict, hard: list, seed: int,
-                 regimes=("seen", "unseen", "hard"), queries=None) -> list[dict]:
+                 regimes=("seen", "unseen", "hard"), queries=None) -> list:
     jobs = []
     if "seen" in regimes:
         by_target: dict[int, list[int]] = {}
@@ -30,28 +31,25 @@ def episode_jobs(base: dict, refs: dict, seen_per_object: int, launches: dict, h
         for tid, branches in sorted(by_target.items()):
             for k in range(seen_per_object):
                 b = branches[k % len(branches)]
-                jobs.append(_job(base, refs["train"][b], b, "seen", [seed, "eval-seen", b, k], k))
+                jobs.append(_job(base, refs["train"][b], b, "seen", [seed, "eval-seen", b, k]))
     if "unseen" in regimes:
         for b in sorted(launches):
-            jobs.append({**_job(base, refs["unseen"][b], b, "unseen", [seed, "eval-unseen", b], 0), "perturb": False})
+            jobs.append(_job(base, refs["unseen"][b], b, "unseen", [seed, "eval-unseen", b], perturb=False))
     if "hard" in regimes:
-        for k, h in enumerate(hard):
+        for h in hard:
             b = int(h["branch_id"])
-            jobs.append(_job(base, refs["train"][b], b, "hard", list(h["identity"]), k))
-    return [j for j in jobs if queries is None or j["query"] in queries]
+            jobs.append(_job(base, refs["train"][b], b, "hard", list(h["identity"])))
+    return [j for j in jobs if queries is None or j.query in queries]
 
 
-def _job(base, ref_entry, branch_id, regime, identity, k):
-    tid, query, ref = ref_entry
-    return {**base, "branch_id": branch_id, "target_id": tid, "query": query, "ref_t": ref.t, "ref_x": ref.x,
-            "ref_u": ref.u, "identity": identity, "regime": regime, "randomize_dynamics": False}
+def _job(base, ref_entry, branch_id, regime, identity, **fields):
+    return job_for(base, ref_entry, branch_id, identity, regime=regime, randomize_dynamics=False, **fields)
 
 
 def run(ctx):
     from singer.io.foxglove import FlightLog
 
     cfg = ctx.cfg.evaluate
-    image_size = (int(ctx.cfg.camera.width), int(ctx.cfg.camera.height))
     paths = world_paths(ctx)
     refs = {"train": references_by_branch(ctx.input("expert.trajectories"), "train"),
             "unseen": references_by_branch(ctx.input("expert.trajectories"), "unseen")}
@@ -67,15 +65,9 @@ def run(ctx):
     queries = None
     if cfg.get("queries"):
         # Only these objects; an unknown query is bad input (exit 2), not an empty table.
-        from stages.common import load_scene
-
         scene = load_scene(paths["ply"], paths["meta"])
         queries = {scene.target(str(q)).query for q in cfg.queries}
     learned = str(ctx.cfg.perception.eval_backend)
-    perception = {learned: perception_paths(ctx, learned)}
-
-    def policy_paths(name):
-        return {"weights": str(ctx.input(f"{name}.weights")), "config": str(ctx.input(f"{name}.config"))}
 
     plan = [(name, learned, ("seen", "unseen", "hard") if name == "dagger@centroid" else ("seen", "unseen"))
             for name in TABLE1]
@@ -84,31 +76,31 @@ def run(ctx):
                             "collision", "final_distance_m", "steps", "traj_pos_m")}
     logged = []
 
-    def fly(name, backend, regimes):
-        base = job_base(ctx, paths, perception[backend], image_size, policy_paths(name))
+    def fly_policy(name, backend, regimes):
+        base = job_base(ctx, backend, ctx.input(f"{name}.weights"), ctx.input(f"{name}.config"))
         jobs = episode_jobs(base, refs, int(cfg.seen_per_object), launches, hard, ctx.seed, regimes, queries)
-        for i, job in enumerate(jobs):
-            job["keep_images"] = len(logged) + i < int(cfg.mcap_episodes) and name == "dagger@centroid"
-        results = ctx.map(policy_episode, jobs, desc=f"evaluate {name} ({backend})")
+        jobs = [replace(job, keep_images=len(logged) + i < int(cfg.mcap_episodes) and name == "dagger@centroid")
+                for i, job in enumerate(jobs)]
+        results = fly(ctx, jobs, f"evaluate {name} ({backend})")
         for i, (job, res) in enumerate(zip(jobs, results)):
             rows["policy"].append(name)
-            rows["regime"].append(job["regime"])
+            rows["regime"].append(job.regime)
             rows["perception"].append(backend)
-            rows["query"].append(job["query"])
+            rows["query"].append(job.query)
             rows["episode"].append(i)
-            rows["branch_id"].append(int(job["branch_id"]))
+            rows["branch_id"].append(int(job.branch_id))
             rows["outcome"].append(res["outcome"])
             rows["success"].append(res["outcome"] == "success")
             rows["collision"].append(res["outcome"] == "collision")
             rows["final_distance_m"].append(float(res["final_distance"]))
             rows["steps"].append(len(res["times"]))
             rows["traj_pos_m"].append(np.asarray(res["true_states"])[:, :3].astype(np.float32).reshape(-1).tolist())
-            if job["keep_images"]:
+            if job.keep_images:
                 logged.append((name, backend, job, res))
         return results
 
     for name, backend, regimes in plan:
-        fly(name, backend, regimes)
+        fly_policy(name, backend, regimes)
     # The best Table-1 policy on seen flights, again with the oracle heatmaps.
     success = {}
     for name in TABLE1:
@@ -117,8 +109,7 @@ def run(ctx):
     best = max(TABLE1, key=lambda n: (success[n], TABLE1.index(n)))
     oracle = str(cfg.oracle_backend)
     if oracle != learned:
-        perception[oracle] = perception_paths(ctx, oracle)
-        fly(best, oracle, ("seen", "unseen"))
+        fly_policy(best, oracle, ("seen", "unseen"))
 
     import pyarrow as pa
 
@@ -128,7 +119,7 @@ def run(ctx):
     write_table(ctx.output("episodes"), out)
     with FlightLog(ctx.output("mcap")) as log:
         for k, (name, backend, job, res) in enumerate(logged):
-            topic = f"/eval/{name}/{job['regime']}/{k}"
+            topic = f"/eval/{name}/{job.regime}/{k}"
             for j, t in enumerate(res["times"]):
                 st = res["true_states"][j]
                 log.pose(topic + "/pose", t, st[:3], st[6:10])

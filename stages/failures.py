@@ -12,10 +12,10 @@ import json
 
 import numpy as np
 
-from stages.augment import references_by_branch
-from stages.common import perception_paths, world_paths, write_table
-from stages.dagger import rollout_jobs
-from stages.rollouts import job_base, policy_episode
+from dataclasses import replace
+
+from singer.learn.jobs import references_by_branch, rollout_jobs
+from stages.common import fly, job_base, write_table
 
 SUCCESS_REWARD = 1000.0
 COLLISION_REWARD = -1000.0
@@ -39,20 +39,15 @@ def step_rewards(in_view: np.ndarray, outcome: str) -> tuple[np.ndarray, np.ndar
 
 def run(ctx):
     cfg = ctx.cfg.failures
-    image_size = (int(ctx.cfg.camera.width), int(ctx.cfg.camera.height))
-    paths = world_paths(ctx)
-    perception = perception_paths(ctx, str(ctx.cfg.perception.eval_backend))
     refs = references_by_branch(ctx.input("expert.trajectories"))
-    policy = {"weights": str(ctx.input("dagger@centroid.weights")), "config": str(ctx.input("dagger@centroid.config"))}
-    base = job_base(ctx, paths, perception, image_size, policy)
-    base["keep_features"] = True
-    jobs = rollout_jobs(base, refs, len(refs), "failures", ctx.seed, 0, label=False)
-    pilots = ctx.map(policy_episode, jobs, desc="pilot episodes")
+    base = job_base(ctx, str(ctx.cfg.perception.eval_backend), ctx.input("dagger@centroid.weights"),
+                    ctx.input("dagger@centroid.config"))
+    jobs = rollout_jobs(base, refs, len(refs), "failures", ctx.seed, 0, label=False, keep_features=True)
+    pilots = fly(ctx, jobs, "pilot episodes")
     failed = [i for i, res in enumerate(pilots) if res["outcome"] != "success"]
     hard = failed[: int(cfg.max_hard)]
     # The expert on the same starts: it executes every step, the policy only observes.
-    expert_jobs = [{**jobs[i], "label": True, "beta": 1.0} for i in hard]
-    experts = ctx.map(policy_episode, expert_jobs, desc="expert episodes") if expert_jobs else []
+    experts = fly(ctx, [replace(jobs[i], label=True, beta=1.0) for i in hard], "expert episodes")
 
     cols = {k: [] for k in ("episode", "source", "branch_id", "query", "step", "reward", "terminal", "outcome")}
     arrays = {"obs": [], "action": [], "next_obs": []}
@@ -64,8 +59,8 @@ def run(ctx):
             rewards, terminals = step_rewards(res["in_view"], res["outcome"])
             cols["episode"] += [episode] * n
             cols["source"] += [source] * n
-            cols["branch_id"] += [jobs[i]["branch_id"]] * n
-            cols["query"] += [jobs[i]["query"]] * n
+            cols["branch_id"] += [jobs[i].branch_id] * n
+            cols["query"] += [jobs[i].query] * n
             cols["step"] += list(range(n))
             cols["reward"] += rewards.tolist()
             cols["terminal"] += terminals.tolist()
@@ -81,7 +76,7 @@ def run(ctx):
     for name, parts in arrays.items():
         out[name] = np.concatenate(parts) if parts else np.zeros((0, width if name != "action" else 4), np.float32)
     write_table(ctx.output("offline"), out)
-    hard_branches = [{"branch_id": jobs[i]["branch_id"], "identity": jobs[i]["identity"], "query": jobs[i]["query"],
+    hard_branches = [{"branch_id": jobs[i].branch_id, "identity": list(jobs[i].identity), "query": jobs[i].query,
                       "pilot_outcome": pilots[i]["outcome"]} for i in hard]
     ctx.output("hard").write_text(json.dumps(hard_branches, sort_keys=True, indent=1))
     outcomes = [pilots[i]["outcome"] for i in hard]

@@ -264,6 +264,17 @@ class MPCExpert:
         self._lam_w = None
         self._lam_g = None
 
+    def warm_state(self):
+        """The warm start to carry to the next solve (None before the first); with
+        `set_warm_state`, one solver serves several episodes in lockstep."""
+        return None if self._w is None else (self._w, self._lam_w, self._lam_g)
+
+    def set_warm_state(self, warm) -> None:
+        if warm is None:
+            self.reset()
+        else:
+            self._w, self._lam_w, self._lam_g = warm
+
     def _shift(self):
         """Advance the stored solution by one interval, repeating the last stage."""
         self._w, self._lam_w, self._lam_g = self._shift_fn(self._w, self._lam_w, self._lam_g)

@@ -327,3 +327,18 @@ class ParquetSampleStream:
             if self.drop_last and s + bs > n:
                 break
             yield self._to_batch(take(buf, slice(s, s + bs)))
+
+
+def training_streams(samples, heatmaps, *, image_kind, image_size, batch_size, seed, train_ids, val_ids,
+                     load_images=True, images_once=False):
+    """Factories epoch -> batches for the train and validation splits.
+
+    images_once: decode images in the first epoch only (the frozen-vision feature cache of
+    DAgger's retraining serves the later epochs by sample id).
+    """
+    def make(ids, shuffle):
+        return lambda epoch: ParquetSampleStream(samples, heatmaps, image_kind=image_kind, image_size=image_size,
+                                                 batch_size=batch_size, shuffle=shuffle, seed=seed, epoch=epoch,
+                                                 filter_branch_ids=ids,
+                                                 load_images=load_images and (epoch == 1 or not images_once))
+    return make(train_ids, True), make(val_ids, False)

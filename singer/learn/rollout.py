@@ -43,54 +43,141 @@ class PolicyEpisodeLog:
 
 def fly_policy(episode, runtime, backend, query: str, *, expert=None, reference=None, expert_params=None,
                expert_executes=None, keep_images: bool = False, keep_features: bool = False) -> PolicyEpisodeLog:
-    """Fly one episode with the policy. `expert_executes(step) -> bool` mixes in the expert (beta).
+    """Fly one episode with the policy: `fly_policy_batch` with a batch of one (the same code
+    path). `expert_executes(step) -> bool` mixes in the expert (beta); `expert_params` are the
+    dynamics the labeling expert assumes (the plant's own: privileged)."""
+    return fly_policy_batch([episode], runtime.model, backend, [query], expert=expert,
+                            references=[reference] if reference is not None else None,
+                            expert_params=[expert_params], expert_executes=[expert_executes],
+                            keep_images=[keep_images], keep_features=[keep_features])[0]
 
-    `expert_params` are the dynamics the labeling expert assumes (the plant's own: privileged).
+
+def _render_rows(renderer, episodes, true_states: np.ndarray, rows: np.ndarray, need_weights: bool):
+    """(rgb (R, H, W, 3) uint8, label weights (R, H, W, L) or None) of the running rows: one
+    `render_states` call when the renderer batches, else frame by frame."""
+    if renderer is not None and hasattr(renderer, "render_states"):
+        batch = renderer.render_states(true_states[rows])
+        rgb = np.clip(np.rint(batch.rgb * 255.0), 0, 255).astype(np.uint8)  # as Frame.rgb_uint8
+        return rgb, (batch.label_weights if need_weights else None)
+    frames = [renderer.render_state(true_states[i]) if renderer is not None else episodes[i].observe().frame
+              for i in rows]
+    rgb = np.stack([f.rgb_uint8() for f in frames])
+    return rgb, (np.stack([f.label_weights for f in frames]) if need_weights else None)
+
+
+def fly_policy_batch(episodes, model, backend, queries, *, renderer=None, expert=None, references=None,
+                     expert_params=None, expert_executes=None, keep_images=None, keep_features=None,
+                     timings: dict | None = None) -> list[PolicyEpisodeLog]:
+    """Fly B episodes in lockstep: per control step one render call for the running drones,
+    one heatmap call, one centroid-feature call and one SV-Net forward for the batch, then
+    the MPC labels (one warm-started solve per labeled drone) and each episode's step.
+
+    `renderer`: renders the frames (`render_states` for a batch when it has one); None uses
+    each episode's own renderer. `references[i]` (or None) is what the expert tracks for row
+    i: rows with one, when `expert` is given, are labeled. Lists are per row. A finished
+    episode leaves the batch; the perception and policy forwards keep their shape (the row
+    repeats its last frame), so no row's result depends on when the others end.
+    `timings`, if given, accumulates seconds per part (render, heatmap, features, policy,
+    expert, step).
     """
+    import time
+
+    clock = time.perf_counter
+    spent = timings if timings is not None else {}
+    for part in ("render", "heatmap", "features", "policy", "expert", "step"):
+        spent.setdefault(part, 0.0)
     from singer.perception.colormap import turbo
     from singer.perception.features import centroid_features_batch
+    from singer.policy.runtime import PolicyBatchRuntime
 
+    size = len(episodes)
+    if size == 0:
+        return []
+    per_row = lambda values, default: list(values) if values is not None else [default] * size  # noqa: E731
+    queries = list(queries)
+    references = per_row(references, None)
+    expert_params = per_row(expert_params, None)
+    expert_executes = per_row(expert_executes, None)
+    keep_images = per_row(keep_images, False)
+    keep_features = per_row(keep_features, False)
+    if not all(len(x) == size for x in (queries, references, expert_params, expert_executes, keep_images, keep_features)):
+        raise ValueError(f"fly_policy_batch: every per-row list must have {size} entries")
+    labeled = [expert is not None and ref is not None for ref in references]
+
+    runtime = PolicyBatchRuntime(model, size)
     use_centroid = bool(runtime.config.centroid)
     show_heatmap = runtime.config.image_kind == "heatmap"
-    log = PolicyEpisodeLog()
-    obs = episode.observe()
-    runtime.reset(obs.state, obs.t)
-    if expert is not None:
-        expert.reset()
-    while True:
-        frame = obs.frame
-        rgb = frame.rgb_uint8()
-        weights = frame.label_weights[None] if backend.needs_label_weights else None
-        heat = backend.heatmaps(rgb[None], weights, query)[0]
-        feats = centroid_features_batch(heat[None])[0]
+    logs = [PolicyEpisodeLog() for _ in range(size)]
+    observations = [ep.observe() for ep in episodes]
+    states = np.stack([o.state for o in observations])
+    true_states = np.stack([o.true_state for o in observations])
+    ts = np.array([o.t for o in observations])
+    for i, o in enumerate(observations):
+        runtime.reset(i, o.state, o.t)
+    warm = [None] * size
+    active = np.array([not ep.done for ep in episodes])
+    rgb = weights = None
+    while active.any():
+        rows = np.flatnonzero(active)
+        t0 = clock()
+        rgb_rows, weight_rows = _render_rows(renderer, episodes, true_states, rows, backend.needs_label_weights)
+        if rgb is None:  # finished rows keep their last frame: the forwards keep their shape
+            rgb = np.zeros((size, *rgb_rows.shape[1:]), np.uint8)
+            if weight_rows is not None:
+                weights = np.zeros((size, *weight_rows.shape[1:]), weight_rows.dtype)
+        rgb[rows] = rgb_rows
+        if weights is not None:
+            weights[rows] = weight_rows
+        t1 = clock()
+        heat = backend.heatmaps_rows(rgb, weights, queries)
+        t2 = clock()
+        feats = centroid_features_batch(heat)
         colored = turbo(heat)
-        image = colored if show_heatmap else rgb
-        u = runtime.act(image, obs.state, feats[:3] if use_centroid else None, obs.t)
-        executed = u
-        if expert is not None:
-            u_expert = expert.command(obs.state, reference, obs.t, params=expert_params)
-            log.expert_cmds.append(u_expert)
-            if expert_executes is not None and expert_executes(len(log.times)):
-                executed = u_expert
-                runtime.set_executed_command(executed)
-        log.times.append(obs.t)
-        log.states.append(obs.state)
-        log.true_states.append(obs.true_state)
-        log.policy_cmds.append(u)
-        log.executed_cmds.append(executed)
-        log.history.append(runtime.history_features())
-        log.centroid.append(feats)
-        if keep_images:
-            log.rgb.append(rgb)
-            log.heatmap.append(np.clip(np.round(heat * 255.0), 0, 255).astype(np.uint8))
-            log.heatmap_turbo.append(colored)
-        if keep_features:
-            log.head_features.append(runtime.last_features)
-        info = episode.step(executed)
-        log.in_view.append(bool(info.target_in_view))
-        if info.done:
-            break
-        obs = episode.observe()
-    log.outcome = episode.outcome
-    log.final_distance = float(episode.final_distance)
-    return log
+        t3 = clock()
+        commands, head = runtime.act(colored if show_heatmap else rgb, states, feats[:, :3] if use_centroid else None,
+                                     ts, active)
+        t4 = clock()
+        spent["render"] += t1 - t0
+        spent["heatmap"] += t2 - t1
+        spent["features"] += t3 - t2
+        spent["policy"] += t4 - t3
+        for i in rows:
+            log = logs[i]
+            u = commands[i]
+            executed = u
+            if labeled[i]:
+                t5 = clock()
+                expert.set_warm_state(warm[i])
+                u_expert = expert.command(states[i], references[i], float(ts[i]), params=expert_params[i])
+                warm[i] = expert.warm_state()
+                spent["expert"] += clock() - t5
+                log.expert_cmds.append(u_expert)
+                if expert_executes[i] is not None and expert_executes[i](len(log.times)):
+                    executed = u_expert
+                    runtime.set_executed_command(i, executed)
+            log.times.append(float(ts[i]))
+            log.states.append(states[i].copy())
+            log.true_states.append(true_states[i].copy())
+            log.policy_cmds.append(u)
+            log.executed_cmds.append(executed)
+            log.history.append(runtime.history_features(i))
+            log.centroid.append(feats[i])
+            if keep_images[i]:
+                log.rgb.append(rgb[i].copy())
+                log.heatmap.append(np.clip(np.round(heat[i] * 255.0), 0, 255).astype(np.uint8))
+                log.heatmap_turbo.append(colored[i])
+            if keep_features[i]:
+                log.head_features.append(head[i])
+            t6 = clock()
+            info = episodes[i].step(executed)
+            log.in_view.append(bool(info.target_in_view))
+            if info.done:
+                active[i] = False
+            else:
+                obs = episodes[i].observe()  # renders only when the episode has its own renderer
+                states[i], true_states[i], ts[i] = obs.state, obs.true_state, obs.t
+            spent["step"] += clock() - t6
+    for log, ep in zip(logs, episodes):
+        log.outcome = ep.outcome
+        log.final_distance = float(ep.final_distance)
+    return logs

@@ -49,6 +49,24 @@ class HeatmapBackend:
     def heatmaps(self, rgb: np.ndarray, label_weights: np.ndarray | None, query: str) -> np.ndarray:
         raise TypeError(f"{type(self).__name__} does not implement heatmaps()")
 
+    def heatmaps_rows(self, rgb: np.ndarray | None, label_weights: np.ndarray | None,
+                      queries: Sequence[str]) -> np.ndarray:
+        """One query per frame: (B, H, W). Frames sharing a query go through one call, so a
+        row's map depends on its frame and on which rows share its query, never on order."""
+        queries = list(queries)
+        frames = rgb if rgb is not None else label_weights
+        if frames is None or len(queries) != len(frames):
+            raise PerceptionConfigError(f"heatmaps_rows needs one query per frame, got {len(queries)} queries")
+        out = None
+        for query in sorted(set(queries)):
+            rows = np.array([i for i, q in enumerate(queries) if q == query])
+            maps = self.heatmaps(None if rgb is None else rgb[rows],
+                                 None if label_weights is None else label_weights[rows], query)
+            if out is None:
+                out = np.empty((len(queries), *maps.shape[1:]), dtype=maps.dtype)
+            out[rows] = maps
+        return out
+
 
 class SimilarityBackend(HeatmapBackend):
     kind = "similarity"
@@ -103,6 +121,17 @@ class LearnedBackend(HeatmapBackend):
         rgb = _check_rgb(rgb)
         query = _check_query(query)
         return segment(self.model, rgb, self.text_encoder.embed_one(query), batch_size=self.batch_size)
+
+    def heatmaps_rows(self, rgb, label_weights, queries):
+        from singer.perception.segmenter import segment
+
+        rgb = _check_rgb(rgb)
+        queries = [_check_query(q) for q in queries]
+        if len(queries) != rgb.shape[0]:
+            raise PerceptionConfigError(f"heatmaps_rows needs one query per frame, got {len(queries)} for {rgb.shape[0]}")
+        embeds = {q: self.text_encoder.embed_one(q) for q in set(queries)}
+        # One forward for the whole batch, each frame with its own query embedding.
+        return segment(self.model, rgb, np.stack([embeds[q] for q in queries]), batch_size=max(self.batch_size, len(queries)))
 
 
 class ClipSegHeatmapBackend(HeatmapBackend):

@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import torch
 
-from singer.policy.history import HistoryBuffer, _check_command, _check_state
+from singer.policy.history import HISTORY_DIM, HistoryBuffer, _check_command, _check_state
 from singer.policy.svnet import CENTROID_DIM, SVNet, command_state_from, images_to_tensor, vision_state_from
 from singer.sim.frames import RATE_BOUND, THRUST_BOUNDS
 
@@ -104,3 +104,94 @@ class PolicyRuntime:
         command = clamp_command(out)
         self._last_command = command
         return command
+
+
+class PolicyBatchRuntime:
+    """B episodes in lockstep through one SV-Net forward per control step.
+
+    Every `act` runs the network on all B rows, finished ones included (they repeat their
+    last inputs and their outputs are ignored): a batched forward is not bit-identical across
+    batch sizes, so a fixed shape keeps each row's commands independent of when the other
+    episodes of its batch end. Each row keeps its own history, as `PolicyRuntime` does.
+    """
+
+    def __init__(self, model: SVNet, size: int, device: str = "cpu") -> None:
+        if not isinstance(model, SVNet):
+            raise TypeError(f"PolicyBatchRuntime expects an SVNet, got {type(model).__name__}")
+        if int(size) < 1:
+            raise ValueError(f"batch size must be >= 1, got {size}")
+        self.device = torch.device(device)
+        self.model = model.to(self.device).eval()
+        self.config = model.config
+        self.size = int(size)
+        self._histories = [HistoryBuffer() for _ in range(self.size)]
+        self._last_command: list[np.ndarray | None] = [None] * self.size
+        self._reset_t: list[float | None] = [None] * self.size
+        self._started = [False] * self.size
+        self._history_rows = np.zeros((self.size, HISTORY_DIM), np.float32)
+
+    def reset(self, row: int, state, t: float = 0.0) -> None:
+        self._histories[row].reset(state, t)
+        self._reset_t[row] = float(t)
+        self._last_command[row] = None
+        self._started[row] = False
+        self._history_rows[row] = self._histories[row].features()
+
+    def set_executed_command(self, row: int, command) -> None:
+        if not self._started[row]:
+            raise RuntimeError(f"set_executed_command for row {row} before its first act()")
+        self._last_command[row] = _check_command(command, "executed command")
+
+    def history_features(self, row: int) -> np.ndarray:
+        return self._history_rows[row].copy()
+
+    def act(self, images: np.ndarray, states: np.ndarray, centroids: np.ndarray | None, ts: np.ndarray,
+            active: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """images (B, H, W, 3) uint8, states (B, 10), centroids (B, 3) or None, ts (B,), active
+        (B,) bool: rows whose episode is still running (only they advance their history).
+        Returns the clamped commands (B, 4) float64 and the command head's inputs (B, F)."""
+        b = self.size
+        w, h = self.config.image_size
+        images = np.asarray(images)
+        if images.dtype != np.uint8 or images.shape != (b, h, w, 3):
+            raise ValueError(f"images must be uint8 ({b}, {h}, {w}, 3), got {images.dtype} {images.shape}")
+        states = np.asarray(states, dtype=np.float64)
+        if states.shape != (b, 10):
+            raise ValueError(f"states must be ({b}, 10), got {states.shape}")
+        if self.config.centroid:
+            if centroids is None:
+                raise ValueError("this policy is centroid-conditioned; act() needs centroids (B, 3)")
+            centroids = np.asarray(centroids, dtype=np.float64)
+            if centroids.shape != (b, CENTROID_DIM) or not np.all(np.isfinite(centroids)):
+                raise ValueError(f"centroids must be finite ({b}, {CENTROID_DIM}), got {centroids.shape}")
+        for row in np.flatnonzero(active):
+            if self._reset_t[row] is None:
+                raise RuntimeError(f"PolicyBatchRuntime.act: row {row} was never reset")
+            state = _check_state(states[row])
+            if not self._started[row]:
+                if float(ts[row]) != self._reset_t[row]:
+                    raise ValueError(f"row {row}: first act() must be at the reset time {self._reset_t[row]}, "
+                                     f"got t={ts[row]}")
+                self._histories[row].reset(state, float(ts[row]))
+                self._started[row] = True
+            else:
+                self._histories[row].push(float(ts[row]), state, self._last_command[row])
+            self._history_rows[row] = self._histories[row].features()
+
+        def tensor(x):
+            return torch.as_tensor(np.asarray(x, dtype=np.float32), device=self.device)
+
+        with torch.no_grad():
+            features = self.model.command_features(
+                images_to_tensor(images).to(self.device), tensor(vision_state_from(states)),
+                tensor(command_state_from(states)), tensor(self._history_rows),
+                tensor(centroids) if self.config.centroid else None)
+            out = self.model.command(features)
+        out = out.to("cpu").double().numpy()
+        live = np.asarray(active, bool)
+        if not np.all(np.isfinite(out[live])):
+            raise FloatingPointError(f"policy produced a non-finite command at t={ts[live]}")
+        commands = clamp_command(out)
+        for row in np.flatnonzero(live):
+            self._last_command[row] = commands[row].copy()
+        return commands, features.to("cpu").numpy()

@@ -11,7 +11,7 @@ from singer.pipeline.engine import Project, diff_reasons
 from singer.pipeline.scratch import scratch_project
 
 REPO = Path(__file__).resolve().parents[2]
-EDITED = ["stages/rollouts.py", "stages/augment.py", "singer/sim/dynamics.py", "singer/sim/frames.py"]
+EDITED = ["singer/learn/jobs.py", "stages/augment.py", "singer/sim/dynamics.py", "singer/sim/frames.py"]
 
 
 @pytest.fixture
@@ -49,8 +49,8 @@ def test_an_edit_makes_exactly_the_stages_whose_closure_holds_the_file_stale(cop
 def test_the_rollout_glue_is_in_the_closure_of_every_stage_that_flies_a_policy(copy):
     closures = {name: m["closure"] for name, m in _materials(copy).items()}
     for name in ("dagger@plain", "dagger@centroid", "failures", "evaluate"):
-        assert "stages/rollouts.py" in closures[name], name
-    assert "stages/rollouts.py" not in closures["scene"]
+        assert "singer/learn/jobs.py" in closures[name], name
+    assert "singer/learn/jobs.py" not in closures["scene"]
     for name, files in closures.items():
         assert "singer/pipeline/engine.py" not in files, name  # stages do not import the engine
 

@@ -1,0 +1,269 @@
+"""Policy-flight jobs: typed records that pickle to any worker, and the batched runner.
+
+A `PolicyJob` names everything one closed-loop episode needs (files by path, settings as
+plain values, the reference it starts from) and its `identity`, from which its start
+perturbation, plant factors and noise stream are drawn. `group_jobs` puts jobs into fixed
+batches, a pure function of the jobs' identities (sorted, then cut every `batch_size`), and
+`fly_group` flies one batch in lockstep (`singer.learn.rollout.fly_policy_batch`). So an
+episode's result depends on its job and its batch, never on the worker count or executor.
+"""
+
+from __future__ import annotations
+
+import json
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+
+from singer.learn.world import (load_expert, load_field, load_heatmap_backend, load_policy_model, load_renderer,
+                                load_scene, rng_for)
+
+
+@dataclass(frozen=True)
+class WorldPaths:
+    ply: str
+    meta: str
+    field: str
+
+
+@dataclass(frozen=True)
+class PerceptionPaths:
+    """The arguments of `singer.learn.world.load_heatmap_backend`."""
+
+    kind: str
+    ply: str
+    meta: str
+    seg_weights: str | None = None
+    seg_config: str | None = None
+    clipseg_path: str | None = None
+    embeddings: str | None = None
+
+
+@dataclass(frozen=True)
+class PolicyPaths:
+    weights: str
+    config: str
+
+
+@dataclass
+class PolicyJob:
+    world: WorldPaths
+    perception: PerceptionPaths
+    policy: PolicyPaths
+    image_size: tuple[int, int]          # (W, H)
+    sim: dict                            # the sim config: limits, noise, success distance
+    augment: dict                        # start perturbation and plant randomization ranges
+    mpc: dict                            # horizon, solver of the labeling expert
+    branch_id: int
+    target_id: int
+    query: str
+    ref_t: np.ndarray
+    ref_x: np.ndarray
+    ref_u: np.ndarray
+    identity: tuple                      # drives start, plant factors and noise; unique per job
+    regime: str = ""
+    perturb: bool = True                 # perturb the reference's start state
+    randomize_dynamics: bool = True      # draw mass / thrust factors
+    label: bool = False                  # label every visited state with the MPC expert
+    beta: float = 0.0                    # probability that the expert executes a step
+    beta_identity: tuple | None = None
+    keep_images: bool = False
+    keep_features: bool = False
+    extra: dict = field(default_factory=dict)  # the caller's bookkeeping, carried along
+
+    @property
+    def fleet_key(self) -> tuple:
+        """Jobs that may share a batch: one world, perception, policy and image size."""
+        return (self.world, self.perception, self.policy, tuple(self.image_size))
+
+
+# ---- references and starts ---------------------------------------------------------------
+def references_by_branch(trajectories_path, split: str = "train") -> dict:
+    """branch_id -> (target_id, query, Reference) rebuilt from the expert's trajectories table."""
+    import pyarrow.parquet as pq
+
+    from singer.expert.reference import Reference
+
+    table = pq.read_table(trajectories_path)
+    mask = np.asarray(table.column("split").to_pylist()) == split
+    branch = table.column("branch_id").to_numpy()[mask]
+    target = table.column("target_id").to_numpy()[mask]
+    query = np.asarray(table.column("query").to_pylist())[mask]
+    t = table.column("t_s").to_numpy()[mask]
+    rx = _fixed_list(table, "ref_state")[mask]
+    ru = _fixed_list(table, "ref_input")[mask]
+    out = {}
+    for b in np.unique(branch):
+        m = branch == b
+        out[int(b)] = (int(target[m][0]), str(query[m][0]), Reference(t=t[m], x=rx[m], u=ru[m]))
+    return out
+
+
+def _fixed_list(table, name: str) -> np.ndarray:
+    col = table.column(name).combine_chunks()
+    return np.array(col.flatten().to_numpy(zero_copy_only=False), dtype=np.float64).reshape(-1, col.type.list_size)
+
+
+def perturbed_start(ref_x0: np.ndarray, rng: np.random.Generator, cfg: dict) -> np.ndarray:
+    """Start-state perturbation of the facts file: +-pos, +-vel, +-per quaternion component."""
+    from singer.sim import frames
+
+    x = np.array(ref_x0, dtype=np.float64)
+    x[frames.POS] += rng.uniform(-cfg["pos_m"], cfg["pos_m"], 3)
+    x[frames.VEL] += rng.uniform(-cfg["vel_mps"], cfg["vel_mps"], 3)
+    q = x[frames.QUAT] + rng.uniform(-cfg["quat"], cfg["quat"], 4)
+    x[frames.QUAT] = frames.quat_normalize(q)
+    return x
+
+
+def start_state(job: PolicyJob) -> tuple[np.ndarray, float, float]:
+    """The episode's start state and plant mass/thrust factors, from the job's identity."""
+    x0 = np.asarray(job.ref_x)[0]
+    if not job.perturb:
+        return np.array(x0, dtype=np.float64), 1.0, 1.0
+    rng = rng_for(*job.identity)
+    start = perturbed_start(x0, rng, job.augment)
+    if job.randomize_dynamics:
+        a = job.augment
+        return start, 1.0 + rng.uniform(-a["mass_frac"], a["mass_frac"]), 1.0 + rng.uniform(-a["thrust_frac"], a["thrust_frac"])
+    return start, 1.0, 1.0
+
+
+def interleaved_branches(refs: dict) -> list[int]:
+    """Branch ids alternating over targets (first branch of each target, then the second...),
+    so any prefix of the list covers every object evenly."""
+    by_target: dict[int, list[int]] = {}
+    for b in sorted(refs):
+        by_target.setdefault(refs[b][0], []).append(b)
+    lists = [by_target[t] for t in sorted(by_target)]
+    return [lst[k] for k in range(max(map(len, lists))) for lst in lists if k < len(lst)]
+
+
+def job_for(base: dict, ref_entry, branch_id: int, identity, **fields) -> PolicyJob:
+    """A job from the shared `base` fields (world, perception, policy, image_size, sim,
+    augment, mpc) and one branch's (target_id, query, Reference)."""
+    target_id, query, ref = ref_entry
+    return PolicyJob(**base, branch_id=int(branch_id), target_id=int(target_id), query=str(query),
+                     ref_t=np.asarray(ref.t), ref_x=np.asarray(ref.x), ref_u=np.asarray(ref.u),
+                     identity=tuple(identity), **fields)
+
+
+def rollout_jobs(base: dict, refs: dict, count: int, tag: str, seed: int, round_index: int, label: bool,
+                 **fields) -> list[PolicyJob]:
+    """`count` rollouts over the branches, interleaved across objects and continuing where
+    the previous round stopped (so rounds together visit every branch); identity
+    (seed, tag, round, i) drives each rollout's start and dynamics."""
+    branches = interleaved_branches(refs)
+    offset = round_index * count
+    jobs = []
+    for i in range(count):
+        b = branches[(offset + i) % len(branches)]
+        jobs.append(job_for(base, refs[b], b, (seed, tag, round_index, i), label=label, keep_images=label,
+                            beta_identity=(seed, round_index, i), **fields))
+    return jobs
+
+
+# ---- batching ----------------------------------------------------------------------------
+def _identity_key(job: PolicyJob) -> str:
+    return json.dumps([str(p) for p in job.identity], separators=(",", ":"))
+
+
+def group_jobs(jobs: list[PolicyJob], batch_size: int) -> tuple[list[list[PolicyJob]], list[list[int]]]:
+    """Fixed batches: per fleet (world, perception, policy, image size), the jobs sorted by
+    identity and cut every `batch_size`. Returns the batches and each batch's job indices."""
+    if int(batch_size) < 1:
+        raise ValueError(f"batch_size must be >= 1, got {batch_size}")
+    keys = [_identity_key(j) for j in jobs]
+    if len(set(keys)) != len(keys):
+        raise ValueError("two policy jobs share one identity: their episodes would be identical")
+    fleets: dict[tuple, list[int]] = {}
+    for i, job in enumerate(jobs):
+        fleets.setdefault(job.fleet_key, []).append(i)
+    groups: list[list[int]] = []
+    for indices in fleets.values():
+        ordered = sorted(indices, key=lambda i: keys[i])
+        groups += [ordered[k:k + batch_size] for k in range(0, len(ordered), batch_size)]
+    groups.sort(key=lambda g: keys[g[0]])
+    return [[jobs[i] for i in g] for g in groups], groups
+
+
+def ungroup(results: list[list[Any]], groups: list[list[int]]) -> list[Any]:
+    """Per-batch results back in the jobs' original order."""
+    out: list[Any] = [None] * sum(len(g) for g in groups)
+    for indices, batch in zip(groups, results):
+        for i, res in zip(indices, batch):
+            out[i] = res
+    return out
+
+
+def fly_group(jobs: list[PolicyJob]) -> list[dict]:
+    """Fly one batch in lockstep on one torch and one numba thread, whichever process runs it."""
+    import torch
+
+    previous = torch.get_num_threads()
+    torch.set_num_threads(1)
+    try:
+        return _fly_group(jobs)
+    finally:
+        torch.set_num_threads(previous)
+
+
+def _fly_group(jobs: list[PolicyJob]) -> list[dict]:
+    from singer.expert.reference import Reference
+    from singer.learn.rollout import fly_policy_batch
+    from singer.sim.dynamics import QuadParams
+    from singer.sim.episode import Episode
+
+    if len({job.fleet_key for job in jobs}) != 1:
+        raise ValueError("fly_group: a batch must share world, perception, policy and image size")
+    first = jobs[0]
+    world = first.world
+    scene = load_scene(world.ply, world.meta)
+    field = load_field(world.field)
+    width, height = first.image_size
+    renderer = load_renderer(world.ply, world.meta, int(width), int(height))
+    p = first.perception
+    backend = load_heatmap_backend(p.kind, p.ply, p.meta, p.seg_weights, p.seg_config, p.clipseg_path, p.embeddings)
+    model = load_policy_model(first.policy.weights, first.policy.config)
+    episodes, references, plants, executes, factors = [], [], [], [], []
+    for job in jobs:
+        ref = Reference(t=np.asarray(job.ref_t), x=np.asarray(job.ref_x), u=np.asarray(job.ref_u))
+        start, mass_factor, thrust_factor = start_state(job)
+        sim = job.sim
+        max_steps = int(min(sim["max_time_s"] * 20, max(len(ref) * 1.5, len(ref) + 40)))
+        plant = QuadParams(mass_factor=mass_factor, thrust_factor=thrust_factor)
+        episodes.append(Episode(scene, scene.targets[job.target_id], start, field=field, camera=renderer.camera,
+                                params=plant, max_steps=max_steps, rng=rng_for(*job.identity, "noise"),
+                                sensor_noise_std=float(sim["sensor_noise_std"]),
+                                model_noise_std=float(sim["model_noise_std"]),
+                                success_distance=float(sim["success_distance_m"]),
+                                collision_radius=float(sim["collision_radius_m"])))
+        references.append(ref if job.label else None)
+        plants.append(plant)
+        factors.append((mass_factor, thrust_factor))
+        executes.append(_beta_rule(job))
+    expert = None
+    if any(job.label for job in jobs):
+        expert = load_expert(int(first.mpc["horizon"]), str(first.mpc["solver"]))
+    logs = fly_policy_batch(episodes, model, backend, [job.query for job in jobs], renderer=renderer, expert=expert,
+                            references=references, expert_params=plants, expert_executes=executes,
+                            keep_images=[job.keep_images for job in jobs],
+                            keep_features=[job.keep_features for job in jobs])
+    out = []
+    for log, (mass_factor, thrust_factor) in zip(logs, factors):
+        arrays = log.arrays()
+        arrays.update(outcome=log.outcome, final_distance=log.final_distance, mass_factor=mass_factor,
+                      thrust_factor=thrust_factor)
+        out.append(arrays)
+    return out
+
+
+def _beta_rule(job: PolicyJob):
+    if not job.label or job.beta <= 0:
+        return None
+    from singer.learn.dagger import expert_executes
+
+    seed, rnd, ep = job.beta_identity
+    beta = float(job.beta)
+    return lambda step: expert_executes(beta, seed, rnd, ep, step)

@@ -1,0 +1,112 @@
+"""Batched closed-loop flights: a row's result depends on its own episode only."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+
+from singer.learn.rollout import fly_policy, fly_policy_batch
+from singer.perception.backend import make_heatmap_backend
+from singer.perception.segmenter import build_segmenter
+from singer.policy.runtime import PolicyRuntime
+from singer.policy.svnet import SVNet, SVNetConfig
+from singer.sim import frames
+from singer.sim.camera import Camera
+from singer.sim.collision import DistanceField
+from singer.sim.episode import Episode
+from singer.sim.render import SplatRenderer
+from singer.sim.room import build_room
+
+WIDTH, HEIGHT = 32, 24
+
+
+@pytest.fixture(scope="module")
+def world():
+    torch.manual_seed(0)
+    scene = build_room(0, density=0.3)
+    field = DistanceField.from_scene(scene)
+    camera = Camera.scaled(WIDTH, HEIGHT)
+    renderer = SplatRenderer(scene, camera, threads=1)
+    backend = make_heatmap_backend("learned", label_names=list(scene.label_names), segmenter=build_segmenter())
+    model = SVNet(SVNetConfig(image_size=(WIDTH, HEIGHT))).eval()
+    return scene, field, camera, renderer, backend, model
+
+
+def _episode(world, k: int, max_steps: int = 25, renderer=None):
+    scene, field, camera, _, _, _ = world
+    target = scene.targets[k % len(scene.targets)]
+    region = np.asarray(scene.start_regions["seen"], dtype=np.float64)
+    rng = np.random.default_rng(100 + k)
+    position = rng.uniform(region[0], region[1])
+    yaw = float(np.arctan2(*(np.asarray(target.centroid) - position)[1::-1]))
+    return Episode(scene, target, frames.hover_state(position, yaw), field=field, camera=camera, renderer=renderer,
+                   max_steps=max_steps, rng=np.random.default_rng(k), sensor_noise_std=0.02, model_noise_std=0.1)
+
+
+def _fly(world, ks, max_steps=None):
+    scene, _, _, renderer, backend, model = world
+    episodes = [_episode(world, k, **({"max_steps": max_steps[j]} if max_steps else {})) for j, k in enumerate(ks)]
+    logs = fly_policy_batch(episodes, model, backend, [e.target.query for e in episodes], renderer=renderer)
+    return {k: log for k, log in zip(ks, logs)}
+
+
+def _same(a, b):
+    arrays_a, arrays_b = a.arrays(), b.arrays()
+    assert arrays_a.keys() == arrays_b.keys()
+    for name in arrays_a:
+        np.testing.assert_array_equal(arrays_a[name], arrays_b[name], err_msg=name)
+    assert a.outcome == b.outcome and a.final_distance == b.final_distance
+
+
+def test_a_rows_flight_does_not_depend_on_its_position_or_its_neighbours(world):
+    torch.set_num_threads(1)
+    first = _fly(world, [0, 1, 2, 3])
+    permuted = _fly(world, [3, 1, 0, 2])
+    for k in first:
+        _same(first[k], permuted[k])
+    # Other neighbours of the same batch size, one of which ends far earlier: rows 0 and 1 fly the same.
+    other = _fly(world, [0, 1, 7, 8], max_steps=[25, 25, 3, 25])
+    for k in (0, 1):
+        _same(first[k], other[k])
+    assert len(other[7].times) == 3
+
+
+def test_the_single_episode_api_is_the_batch_of_one(world):
+    scene, _, _, renderer, backend, model = world
+    torch.set_num_threads(1)
+    alone = fly_policy(_episode(world, 2, renderer=renderer), PolicyRuntime(model), backend, scene.targets[2].query)
+    batch_of_one = fly_policy_batch([_episode(world, 2)], model, backend, [scene.targets[2].query], renderer=renderer)[0]
+    _same(alone, batch_of_one)
+    assert len(alone.times) > 1 and alone.outcome in ("success", "collision", "timeout", "out_of_sight")
+
+
+def test_expert_labels_follow_each_rows_own_warm_start(world):
+    """Labeling rows in lockstep with one shared solver gives each row the labels it gets alone
+    (the expert executes every step, so the states do not depend on the batch's policy floats)."""
+    from singer.expert.mpc import MPCExpert
+    from singer.expert.reference import Reference
+
+    scene, _, _, renderer, backend, model = world
+    torch.set_num_threads(1)
+    expert = MPCExpert(horizon=10)
+
+    def reference_for(episode):
+        start = episode.state
+        t = np.arange(60) * 0.05
+        x = np.repeat(start[None], len(t), axis=0)
+        x[:, 0] += 0.3 * t  # a slow straight line forward
+        u = np.zeros((len(t), 4))
+        return Reference(t=t, x=x, u=u)
+
+    def labeled(ks):
+        episodes = [_episode(world, k, max_steps=8) for k in ks]
+        logs = fly_policy_batch(episodes, model, backend, [e.target.query for e in episodes], renderer=renderer,
+                                expert=expert, references=[reference_for(e) for e in episodes],
+                                expert_executes=[lambda step: True] * len(ks))  # the expert flies: no policy floats
+        return {k: log for k, log in zip(ks, logs)}
+
+    together = labeled([4, 5])
+    alone = labeled([4])
+    assert len(together[4].expert_cmds) == len(alone[4].expert_cmds) > 1
+    np.testing.assert_array_equal(np.asarray(together[4].expert_cmds), np.asarray(alone[4].expert_cmds))
