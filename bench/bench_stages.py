@@ -22,6 +22,7 @@ from singer.pipeline.scratch import scratch_project
 ROOT = Path(__file__).resolve().parents[1]
 GOALS_S = {"small": 15 * 60, "tiny": 3 * 60}
 MEMORY_GOAL_GIB = 6.0
+NOOP_GOAL_S = 0.25  # issue 11: the default pipeline's no-op run with traced closures
 
 
 def _run_profile(profile: str) -> tuple[list[dict], float, float, dict]:
@@ -49,7 +50,24 @@ def _run_profile(profile: str) -> tuple[list[dict], float, float, dict]:
         shown = subprocess.run([*singer, "show", "bc@centroid", f"profile={profile}", "--json"],
                                capture_output=True, text=True, env=env, timeout=300)
         summary = json.loads(shown.stdout).get("summary", {}) if shown.returncode == 0 else {}
+        summary["noop"] = _noop(singer, profile, env, Path(tmp) / "pycache")
     return json.loads(measured["stdout"]), measured["wall"], measured["maxrss_kb"] / 2**20, summary
+
+
+def _noop(singer: list[str], profile: str, env: dict, bytecode: Path, repeats: int = 7) -> dict:
+    """A no-op `singer run` of the default pipeline once everything is cached (traced
+    closures, schema check and all), with compiled bytecode as on a normal install."""
+    env = {**env, "PYTHONPYCACHEPREFIX": str(bytecode)}
+    env.pop("PYTHONDONTWRITEBYTECODE", None)
+    times = []
+    for index in range(repeats + 1):
+        start = time.perf_counter()
+        subprocess.run([*singer, "run", f"profile={profile}"], check=True, capture_output=True, env=env, timeout=300)
+        if index:  # the first one compiles the bytecode
+            times.append(time.perf_counter() - start)
+    times.sort()
+    return {"median_s": round(times[len(times) // 2], 4), "min_s": round(times[0], 4), "runs": len(times),
+            "goal_s": NOOP_GOAL_S}
 
 
 def main(profiles: tuple[str, ...] = ("tiny", "small")) -> dict:
@@ -62,6 +80,7 @@ def main(profiles: tuple[str, ...] = ("tiny", "small")) -> dict:
                "wall_goal_s": GOALS_S.get(profile), "peak_rss_goal_gib": MEMORY_GOAL_GIB,
                "meets_goals": wall <= GOALS_S.get(profile, float("inf")) and peak_gib < MEMORY_GOAL_GIB,
                "bench_s": round(time.perf_counter() - started, 1)}
+        row["noop_run"] = summary.pop("noop")
         if summary.get("epochs"):
             # The stage also trains the (cheap, image-free) history net first: an upper bound.
             row["bc_seconds_per_epoch_at_most"] = round(seconds.get("bc@centroid", 0.0) / summary["epochs"], 2)
