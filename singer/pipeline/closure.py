@@ -23,10 +23,12 @@ import ast
 import json
 import os
 import sys
+import time
 from dataclasses import dataclass
 from pathlib import Path
 
 from singer.store.fsutil import atomic_write_text
+from singer.store.hashing import RACY_WINDOW_NS
 
 IMPORT_CACHE_VERSION = 1
 _STDLIB = frozenset(sys.stdlib_module_names) | {"__future__", "__main__"}
@@ -61,8 +63,9 @@ class ImportCache:
         if entry is not None and entry[:5] == signature:
             return entry[5]
         names = imported_names(Path(absolute).read_bytes(), module, is_package, absolute)
-        self._entries[absolute] = signature + [names]
-        self._dirty = True
+        if time.time_ns() - st.st_mtime_ns > RACY_WINDOW_NS:  # as StatCache: an edit in the same tick
+            self._entries[absolute] = signature + [names]
+            self._dirty = True
         return names
 
     def save(self) -> None:
@@ -127,7 +130,9 @@ class Resolver:
         top = name.partition(".")[0]
         found = self._local_top.get(top)
         if found is None:
-            found = (self.root / top).is_dir() or (self.root / f"{top}.py").is_file()
+            # A package (with __init__.py) or a module: a bare folder (data/, docs/) that shares
+            # its name with a third-party or stdlib module must not capture it.
+            found = (self.root / top / "__init__.py").is_file() or (self.root / f"{top}.py").is_file()
             self._local_top[top] = found
         return found
 

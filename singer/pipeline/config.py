@@ -105,7 +105,11 @@ def _register_resolvers(omegaconf) -> None:
     """`${with_suffix:${a.path},.yaml}`: a sibling file's path, so a config can name a derived
     file explicitly (and `files:` can hash it) instead of a stage guessing it."""
     if not omegaconf.has_resolver("with_suffix"):
-        omegaconf.register_new_resolver("with_suffix", lambda path, suffix: str(Path(str(path)).with_suffix(str(suffix))))
+        omegaconf.register_new_resolver("with_suffix", _with_suffix)
+
+
+def _with_suffix(path, suffix):
+    return None if path is None else str(Path(str(path)).with_suffix(str(suffix)))
 
 
 def expand_sweep(overrides: list[str]) -> list[list[str]]:

@@ -223,7 +223,7 @@ class Project:
             if not isinstance(value, str) or not value:
                 raise PipelineError(f"config: {dotted} = {value!r}: expected a file or folder path (stage '{stage.name}' "
                                     f"lists it in `files:`)")
-            path = os.path.abspath(os.path.expanduser(value))
+            path = os.path.abspath(value)  # as the stage opens it: no ~ expansion
             if path not in self._file_memo:
                 self._file_memo[path] = self._hash_file_param(dotted, path)
             out[dotted] = {"path": path, "hash": self._file_memo[path]}
@@ -235,11 +235,21 @@ class Project:
             return cache.hash(path)
         if os.path.isdir(path):
             tree: dict[str, str] = {}
-            for dirpath, dirnames, filenames in os.walk(path):
-                dirnames.sort()
-                for name in sorted(filenames):
-                    full = os.path.join(dirpath, name)
-                    tree[Path(os.path.relpath(full, path)).as_posix()] = cache.hash(full)
+            seen: set[str] = set()
+            try:
+                for dirpath, dirnames, filenames in os.walk(path, followlinks=True):
+                    real = os.path.realpath(dirpath)
+                    if real in seen:  # a link cycle
+                        dirnames[:] = []
+                        continue
+                    seen.add(real)
+                    # VCS and cache folders change without the content a stage reads changing.
+                    dirnames[:] = sorted(d for d in dirnames if not d.startswith(".") and d != "__pycache__")
+                    for name in sorted(filenames):
+                        full = os.path.join(dirpath, name)
+                        tree[Path(os.path.relpath(full, path)).as_posix()] = cache.hash(full)
+            except OSError as error:
+                raise PipelineError(f"config: {dotted} = {path!r}: cannot read {error.filename}: {error.strerror}") from None
             return sha256_json({"tree": tree})
         raise PipelineError(f"config: {dotted} = {path!r}: no such file or folder")
 
@@ -510,6 +520,11 @@ def _forget_project_modules(resolver: Resolver) -> None:
     keep = set(kept) | {prefix for name in kept for prefix in _package_prefixes(name)}
     for name in [n for n in sys.modules if resolver.is_local(n) and n not in keep and n != "__main__"]:
         del sys.modules[name]
+        parent, _, child = name.rpartition(".")
+        if parent in keep and parent in sys.modules:
+            # `from singer import sim` reads the kept package's attribute first: drop it too,
+            # or the stage would get the forgotten module back.
+            sys.modules[parent].__dict__.pop(child, None)
     importlib.invalidate_caches()
 
 
@@ -522,7 +537,20 @@ def _check_closure(stage: Stage, resolver: Resolver, loaded, closure_files) -> N
     """Every project module the stage (or a worker) loaded must lie in its traced closure; a
     module reached some other way (`importlib.import_module` on a computed name) would leave
     the key incomplete, so the stage fails instead."""
-    outside = {name: rel for name, rel in loaded_project_modules(resolver, loaded).items() if rel not in closure_files}
+    local = loaded_project_modules(resolver, loaded)
+    elsewhere = {}
+    for name, rel in local.items():
+        path = getattr(sys.modules.get(name), "__file__", None)
+        if path and os.path.realpath(path) != os.path.realpath(resolver.root / rel):
+            elsewhere[name] = path
+    if elsewhere:
+        listed = ", ".join(f"{name} from {path}" for name, path in sorted(elsewhere.items()))
+        raise PipelineError(
+            f"stage '{stage.name}' ran project module(s) from outside the project: {listed}. The key hashes the "
+            f"project's own files ({resolver.root}), so another copy on sys.path (an installed package of the same "
+            f"name) would make it wrong: install the project itself (pip install -e .) or link the package in"
+        )
+    outside = {name: rel for name, rel in local.items() if rel not in closure_files}
     if outside:
         listed = ", ".join(f"{name} ({rel})" for name, rel in sorted(outside.items()))
         raise PipelineError(
@@ -591,7 +619,10 @@ class Runner:
                 elif result.error:
                     self.err("\n".join("  " + l for l in result.error.rstrip().splitlines()))
         finally:
-            self.project.close()
+            try:
+                self.project.close()
+            except OSError as error:  # the stat/import caches are only speed-ups (a full disk)
+                self.err(f"singer: could not save the hash caches: {error}")
             from singer.pipeline.executor import shutdown_ray
 
             shutdown_ray()
@@ -766,10 +797,17 @@ class Runner:
 def _out_of_space(error: BaseException | None) -> bool:
     import errno
 
-    if not isinstance(error, OSError):
-        return False
-    # Some writers (pyarrow, numpy) raise an OSError without errno but with the C message.
-    return error.errno in (errno.ENOSPC, errno.EDQUOT) or "No space left on device" in str(error)
+    # Writers wrap it: pyarrow and numpy raise an OSError without errno, torch and
+    # safetensors other types with the C message, a stage may raise `X from OSError`.
+    seen = 0
+    while error is not None and seen < 8:
+        if isinstance(error, OSError) and error.errno in (errno.ENOSPC, errno.EDQUOT):
+            return True
+        if "No space left on device" in str(error) or "StorageFull" in str(error):
+            return True
+        error = error.__cause__ or error.__context__
+        seen += 1
+    return False
 
 
 def _free_space(path: Path) -> str:

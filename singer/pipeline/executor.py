@@ -268,10 +268,12 @@ class RayExecutor(Executor):
                 done, pending = ray.wait(pending, num_returns=1)
                 yield from done
 
+        results: list = [None] * len(items)
         try:
             for ref in progress(finished(), total=len(items), desc=desc, log=log):
                 try:
-                    self.loaded_modules.update(ray.get(ref)[1])
+                    results[index_of[ref]], loaded = ray.get(ref)
+                    self.loaded_modules.update(loaded)
                 except Exception as error:
                     index = index_of[ref]
                     cause = getattr(error, "cause", None)
@@ -280,7 +282,7 @@ class RayExecutor(Executor):
             for ref in pending:
                 ray.cancel(ref, force=True)
             raise
-        return [result for result, _ in ray.get(refs)]
+        return results
 
 
 def shutdown_ray() -> None:

@@ -292,3 +292,51 @@ def test_strict_env_puts_package_versions_in_the_key(mini):
     stage = plain.spec.stages["first"]
     assert "env" not in plain.material(stage, {})
     assert "numpy" in strict.material(stage, {})["env"]
+
+
+def test_a_sweep_member_sees_an_edit_reached_through_a_package_attribute(mini, monkeypatch):
+    """`from lib import values` reads the package's attribute: the purge must drop it too."""
+    from singer import cli
+    from singer.pipeline import engine
+
+    _write(mini, "stages/first.py", """
+        import json
+        def run(ctx):
+            from lib import values
+            ctx.output("out").write_text(json.dumps({"value": values.VALUE + ctx.cfg.first.value}))
+    """)
+    original = engine.Runner.run
+    calls: list[int] = []
+
+    def run_then_edit(self, *args, **kwargs):
+        results = original(self, *args, **kwargs)
+        calls.append(1)
+        if len(calls) == 1:
+            (mini / "lib" / "values.py").write_text("VALUE = 500\n")
+        return results
+
+    monkeypatch.setattr(engine.Runner, "run", run_then_edit)
+    assert cli.main(["--project", str(mini), "run", "-m", "first.value=1,2", "first"]) == 0
+    project = Project(mini, ["first.value=2"])
+    record = project.store.read_record(project.store.read_ref("first")["key"])
+    assert json.loads(project.store.object_path(record["outputs"]["out"]["hash"]).read_text()) == {"value": 502}
+
+
+def test_a_project_module_run_from_another_copy_fails_the_stage(mini):
+    """The project has its own singer/ copy, but the engine's singer package is the one
+    imported: the stage would run code the key never hashed."""
+    import singer.sim.frames as engine_copy
+
+    source = Path(engine_copy.__file__).read_text()
+    _write(mini, "singer/__init__.py", "")
+    _write(mini, "singer/sim/__init__.py", "")
+    (mini / "singer" / "sim" / "frames.py").write_text(source)
+    _write(mini, "stages/first.py", """
+        import json
+        def run(ctx):
+            import singer.sim.frames
+            ctx.output("out").write_text(json.dumps({"dim": singer.sim.frames.STATE_DIM}))
+    """)
+    results = Runner(Project(mini), echo=lambda line: None, err=lambda line: None).run(["first"])
+    assert results[0].status == "failed"
+    assert "from outside the project" in results[0].error and "singer.sim.frames" in results[0].error
