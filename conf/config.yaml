@@ -26,7 +26,8 @@ sim:
   max_time_s: 24.0           # episode time limit
 
 rollout:
-  batch_size: 32             # drones flown in lockstep per batch; batches are cut from jobs sorted by identity
+  batch_size: 8              # drones flown in lockstep per batch (cut from the jobs sorted by identity): 8 keeps
+                             # both workers busy on a DAgger round of 16 rollouts
 
 camera:
   width: 64                  # policy input resolution; renders for the policy use it

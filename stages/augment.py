@@ -12,7 +12,7 @@ import json
 
 import numpy as np
 
-from singer.learn.jobs import perturbed_start, references_by_branch
+from singer.learn.branches import perturbed_start, references_by_branch
 from stages.common import SampleRows, chunks, load_expert, load_field, load_renderer, load_scene, rng_for, world_paths
 
 

@@ -71,27 +71,6 @@ def perception_paths(ctx, kind: str) -> dict:
             "embeddings": str(ctx.input("perception_train.embeddings"))}
 
 
-def job_base(ctx, perception_kind: str, weights: str, config: str) -> dict:
-    """The fields every policy job of a stage shares (see singer.learn.jobs.PolicyJob)."""
-    from singer.learn.jobs import PerceptionPaths, PolicyPaths, WorldPaths
-
-    return {"world": WorldPaths(**world_paths(ctx)), "perception": PerceptionPaths(**perception_paths(ctx, perception_kind)),
-            "policy": PolicyPaths(str(weights), str(config)),
-            "image_size": (int(ctx.cfg.camera.width), int(ctx.cfg.camera.height)),
-            "sim": ctx.cfg.sim.to_dict(), "augment": ctx.cfg.augment.to_dict(), "mpc": ctx.cfg.expert.mpc.to_dict()}
-
-
-def fly(ctx, jobs: list, desc: str) -> list[dict]:
-    """Fly policy jobs in fixed batches of `rollout.batch_size` (membership a pure function of
-    the jobs' identities), one `ctx.map` item per batch; results in job order."""
-    from singer.learn.jobs import fly_group, group_jobs, ungroup
-
-    if not jobs:
-        return []
-    groups, indices = group_jobs(jobs, int(ctx.cfg.rollout.batch_size))
-    return ungroup(ctx.map(fly_group, groups, desc=f"{desc} ({len(jobs)} in {len(groups)} batches)"), indices)
-
-
 class SampleRows:
     """Rows of the samples.parquet schema (docs/data-formats.md), one rollout at a time.
 

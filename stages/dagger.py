@@ -15,7 +15,8 @@ import shutil
 
 from singer.learn.data import training_streams
 from singer.learn.jobs import references_by_branch, rollout_jobs
-from stages.common import HeatmapRows, SampleRows, fly, job_base, write_table
+from stages.common import HeatmapRows, SampleRows, write_table
+from stages.flights import fly, job_base
 
 
 def outcome_rates(results: list[dict]) -> tuple[float, float]:

@@ -15,7 +15,8 @@ import numpy as np
 from dataclasses import replace
 
 from singer.learn.jobs import job_for, references_by_branch
-from stages.common import fly, job_base, load_scene, world_paths, write_table
+from stages.common import load_scene, world_paths, write_table
+from stages.flights import fly, job_base
 
 TABLE1 = ["bc@plain", "dagger@plain", "bc@centroid", "dagger@centroid"]
 IQL = ["iql@full", "iql@head"]

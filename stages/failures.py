@@ -15,7 +15,8 @@ import numpy as np
 from dataclasses import replace
 
 from singer.learn.jobs import references_by_branch, rollout_jobs
-from stages.common import fly, job_base, write_table
+from stages.common import write_table
+from stages.flights import fly, job_base
 
 SUCCESS_REWARD = 1000.0
 COLLISION_REWARD = -1000.0

@@ -16,6 +16,7 @@ from typing import Any
 
 import numpy as np
 
+from singer.learn.branches import interleaved_branches, perturbed_start, references_by_branch  # noqa: F401
 from singer.learn.world import (load_expert, load_field, load_heatmap_backend, load_policy_model, load_renderer,
                                 load_scene, rng_for)
 
@@ -74,49 +75,11 @@ class PolicyJob:
 
     @property
     def fleet_key(self) -> tuple:
-        """Jobs that may share a batch: one world, perception, policy and image size."""
-        return (self.world, self.perception, self.policy, tuple(self.image_size))
+        """Jobs that may share a batch: one world, perception, policy, image size and expert."""
+        return (self.world, self.perception, self.policy, tuple(self.image_size), tuple(sorted(self.mpc.items())))
 
 
-# ---- references and starts ---------------------------------------------------------------
-def references_by_branch(trajectories_path, split: str = "train") -> dict:
-    """branch_id -> (target_id, query, Reference) rebuilt from the expert's trajectories table."""
-    import pyarrow.parquet as pq
-
-    from singer.expert.reference import Reference
-
-    table = pq.read_table(trajectories_path)
-    mask = np.asarray(table.column("split").to_pylist()) == split
-    branch = table.column("branch_id").to_numpy()[mask]
-    target = table.column("target_id").to_numpy()[mask]
-    query = np.asarray(table.column("query").to_pylist())[mask]
-    t = table.column("t_s").to_numpy()[mask]
-    rx = _fixed_list(table, "ref_state")[mask]
-    ru = _fixed_list(table, "ref_input")[mask]
-    out = {}
-    for b in np.unique(branch):
-        m = branch == b
-        out[int(b)] = (int(target[m][0]), str(query[m][0]), Reference(t=t[m], x=rx[m], u=ru[m]))
-    return out
-
-
-def _fixed_list(table, name: str) -> np.ndarray:
-    col = table.column(name).combine_chunks()
-    return np.array(col.flatten().to_numpy(zero_copy_only=False), dtype=np.float64).reshape(-1, col.type.list_size)
-
-
-def perturbed_start(ref_x0: np.ndarray, rng: np.random.Generator, cfg: dict) -> np.ndarray:
-    """Start-state perturbation of the facts file: +-pos, +-vel, +-per quaternion component."""
-    from singer.sim import frames
-
-    x = np.array(ref_x0, dtype=np.float64)
-    x[frames.POS] += rng.uniform(-cfg["pos_m"], cfg["pos_m"], 3)
-    x[frames.VEL] += rng.uniform(-cfg["vel_mps"], cfg["vel_mps"], 3)
-    q = x[frames.QUAT] + rng.uniform(-cfg["quat"], cfg["quat"], 4)
-    x[frames.QUAT] = frames.quat_normalize(q)
-    return x
-
-
+# ---- starts ----------------------------------------------------------------------------
 def start_state(job: PolicyJob) -> tuple[np.ndarray, float, float]:
     """The episode's start state and plant mass/thrust factors, from the job's identity."""
     x0 = np.asarray(job.ref_x)[0]
@@ -128,16 +91,6 @@ def start_state(job: PolicyJob) -> tuple[np.ndarray, float, float]:
         a = job.augment
         return start, 1.0 + rng.uniform(-a["mass_frac"], a["mass_frac"]), 1.0 + rng.uniform(-a["thrust_frac"], a["thrust_frac"])
     return start, 1.0, 1.0
-
-
-def interleaved_branches(refs: dict) -> list[int]:
-    """Branch ids alternating over targets (first branch of each target, then the second...),
-    so any prefix of the list covers every object evenly."""
-    by_target: dict[int, list[int]] = {}
-    for b in sorted(refs):
-        by_target.setdefault(refs[b][0], []).append(b)
-    lists = [by_target[t] for t in sorted(by_target)]
-    return [lst[k] for k in range(max(map(len, lists))) for lst in lists if k < len(lst)]
 
 
 def job_for(base: dict, ref_entry, branch_id: int, identity, **fields) -> PolicyJob:
@@ -216,7 +169,7 @@ def _fly_group(jobs: list[PolicyJob]) -> list[dict]:
     from singer.sim.episode import Episode
 
     if len({job.fleet_key for job in jobs}) != 1:
-        raise ValueError("fly_group: a batch must share world, perception, policy and image size")
+        raise ValueError("fly_group: a batch must share world, perception, policy, image size and expert settings")
     first = jobs[0]
     world = first.world
     scene = load_scene(world.ply, world.meta)

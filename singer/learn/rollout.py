@@ -165,7 +165,7 @@ def fly_policy_batch(episodes, model, backend, queries, *, renderer=None, expert
             if keep_images[i]:
                 log.rgb.append(rgb[i].copy())
                 log.heatmap.append(np.clip(np.round(heat[i] * 255.0), 0, 255).astype(np.uint8))
-                log.heatmap_turbo.append(colored[i])
+                log.heatmap_turbo.append(colored[i].copy())  # a view would pin the whole batch
             if keep_features[i]:
                 log.head_features.append(head[i])
             t6 = clock()

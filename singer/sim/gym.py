@@ -11,7 +11,7 @@ Importing this module registers ``singer/Nav-v0``::
 
 Both envs run on `NavBatch`, one batched stepping core: per control step (20 Hz) every
 sub-env's `Episode` takes its command, then one render call for all sub-envs
-(`render_states` when the renderer has it), one `heatmaps_rows` call, one
+(`render_states`), one `heatmaps_rows` call, one
 `centroid_features_batch` call - the per-step order of `singer.learn.rollout.fly_policy_batch`
 (render -> heatmaps -> centroid features -> policy), with the policy outside. `NavEnv` is a
 batch of one, so `NavVectorEnv(num_envs=1)` behaves exactly like it.
@@ -83,31 +83,6 @@ def default_world(seed: int = DEFAULT_SCENE_SEED, density: float = DEFAULT_SCENE
 
     scene = build_room(int(seed), density=float(density))
     return scene, DistanceField.from_scene(scene)
-
-
-def _heatmaps_rows(backend, rgb, weights, queries: Sequence[str]) -> np.ndarray:
-    """`backend.heatmaps_rows` when the backend has it, else the same grouping by query."""
-    rows_fn = getattr(backend, "heatmaps_rows", None)
-    if rows_fn is not None:
-        return rows_fn(rgb, weights, list(queries))
-    queries = list(queries)
-    out = None
-    for query in sorted(set(queries)):
-        rows = np.array([i for i, q in enumerate(queries) if q == query])
-        maps = backend.heatmaps(None if rgb is None else rgb[rows],
-                                None if weights is None else weights[rows], query)
-        if out is None:
-            out = np.empty((len(queries), *maps.shape[1:]), dtype=maps.dtype)
-        out[rows] = maps
-    return out
-
-
-def _render_batch(renderer, states: np.ndarray) -> list:
-    """One call for the whole batch when the renderer has `render_states`."""
-    batch = getattr(renderer, "render_states", None)
-    if batch is not None:
-        return list(batch(states))
-    return [renderer.render_state(s) for s in states]
 
 
 class NavBatch:
@@ -323,17 +298,10 @@ class NavBatch:
         obs = [e.observe() for e in self.episodes]
         true_states = np.stack([o.true_state for o in obs])
         states = np.stack([o.state for o in obs]).astype(np.float32)
-        rendered = _render_batch(self.renderer, true_states)
-        n, h, w = self.num_envs, self.camera.height, self.camera.width
-        rgb = np.empty((n, h, w, 3), np.uint8)
-        weights = None
-        for i, frame in enumerate(rendered):
-            rgb[i] = frame.rgb_uint8()
-            if self._needs_weights:
-                if weights is None:
-                    weights = np.empty((n, *frame.label_weights.shape), frame.label_weights.dtype)
-                weights[i] = frame.label_weights
-        heat = _heatmaps_rows(self.backend, rgb, weights, self.row_queries)
+        batch = self.renderer.render_states(true_states)
+        rgb = np.clip(np.rint(batch.rgb * 255.0), 0, 255).astype(np.uint8)  # as Frame.rgb_uint8
+        weights = batch.label_weights if self._needs_weights else None
+        heat = self.backend.heatmaps_rows(rgb, weights, self.row_queries)
         heat = np.clip(np.asarray(heat, dtype=np.float32), 0.0, 1.0)
         feats = centroid_features_batch(heat).astype(np.float32)
         space = self.single_observation_space["centroid"]

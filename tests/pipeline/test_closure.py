@@ -322,9 +322,10 @@ def test_a_sweep_member_sees_an_edit_reached_through_a_package_attribute(mini, m
     assert json.loads(project.store.object_path(record["outputs"]["out"]["hash"]).read_text()) == {"value": 502}
 
 
-def test_a_project_module_run_from_another_copy_fails_the_stage(mini):
+def test_a_project_module_run_from_another_copy_fails_the_stage(mini, singer):
     """The project has its own singer/ copy, but the engine's singer package is the one
-    imported: the stage would run code the key never hashed."""
+    imported: the stage would run code the key never hashed. (In a subprocess: the run
+    forgets the project's singer.* modules, which must not happen to this test process.)"""
     import singer.sim.frames as engine_copy
 
     source = Path(engine_copy.__file__).read_text()
@@ -337,6 +338,5 @@ def test_a_project_module_run_from_another_copy_fails_the_stage(mini):
             import singer.sim.frames
             ctx.output("out").write_text(json.dumps({"dim": singer.sim.frames.STATE_DIM}))
     """)
-    results = Runner(Project(mini), echo=lambda line: None, err=lambda line: None).run(["first"])
-    assert results[0].status == "failed"
-    assert "from outside the project" in results[0].error and "singer.sim.frames" in results[0].error
+    proc = singer(mini, "run", "first", check=2)
+    assert "from outside the project" in proc.stderr and "singer.sim.frames" in proc.stderr

@@ -217,28 +217,22 @@ class _Spy:
         return counted
 
 
-def test_one_render_and_one_heatmap_call_per_step_and_per_frame_fallback():
+def test_one_render_and_one_heatmap_call_per_step():
     n = 3
     batched = nav.NavVectorEnv(n, **SMALL)
-    plain = nav.NavVectorEnv(n, **SMALL)
-    core_b, core_p = batched.unwrapped.core, plain.unwrapped.core
-    if not hasattr(core_b.renderer, "render_states"):
-        pytest.skip("this renderer has no render_states")
-    core_b.renderer = _Spy(core_b.renderer)
-    core_b.backend = _Spy(core_b.backend)
-    core_p.renderer = _Spy(core_p.renderer, hide=("render_states",))
+    reference = nav.NavVectorEnv(n, **SMALL)
+    core = batched.unwrapped.core
+    core.renderer = _Spy(core.renderer)
+    core.backend = _Spy(core.backend)
     a, _ = batched.reset(seed=2)
-    b, _ = plain.reset(seed=2)
+    b, _ = reference.reset(seed=2)
     for _ in range(4):
         a, *_ = batched.step(np.tile(HOVER, (n, 1)))
-        b, *_ = plain.step(np.tile(HOVER, (n, 1)))
+        b, *_ = reference.step(np.tile(HOVER, (n, 1)))
     for key in nav.OBSERVATION_KEYS:
         np.testing.assert_array_equal(a[key], b[key])
-    assert core_b.renderer.calls == {"render_states": 5}  # reset + 4 steps, all sub-envs at once
-    assert core_b.backend.calls.get("heatmaps_rows", 0) + core_b.backend.calls.get("heatmaps", 0) >= 5
-    if hasattr(core_b.backend._inner, "heatmaps_rows"):
-        assert core_b.backend.calls["heatmaps_rows"] == 5
-    assert core_p.renderer.calls == {"render_state": 5 * n}
+    assert core.renderer.calls == {"render_states": 5}  # reset + 4 steps, all sub-envs at once
+    assert core.backend.calls == {"heatmaps_rows": 5}
 
 
 def test_vector_env_matches_gymnasium_sync_vector_env_of_single_envs():
