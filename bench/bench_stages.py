@@ -70,7 +70,9 @@ def _noop(singer: list[str], profile: str, env: dict, bytecode: Path, repeats: i
             "goal_s": NOOP_GOAL_S}
 
 
-def main(profiles: tuple[str, ...] = ("tiny", "small")) -> dict:
+def main(profiles: tuple[str, ...] | None = None) -> dict:
+    # BENCH_PROFILES=tiny python -m bench stages: the quick half alone.
+    profiles = profiles or tuple(p for p in os.environ.get("BENCH_PROFILES", "tiny,small").split(",") if p)
     out: dict = {}
     for profile in profiles:
         started = time.perf_counter()
