@@ -31,6 +31,11 @@ class PolicyEpisodeLog:
     outcome: str = ""
     final_distance: float = float("nan")
 
+    # Per-step widths of the arrays every episode has, so one that ends before its first step
+    # (a start inside an obstacle) still yields well-shaped, empty arrays.
+    _ALWAYS = {"times": (), "states": (10,), "true_states": (10,), "policy_cmds": (4,), "executed_cmds": (4,),
+               "history": (75,), "centroid": (4,), "in_view": ()}
+
     def arrays(self) -> dict[str, np.ndarray]:
         out = {}
         for name in ("times", "states", "true_states", "policy_cmds", "executed_cmds", "expert_cmds", "history",
@@ -38,6 +43,8 @@ class PolicyEpisodeLog:
             values = getattr(self, name)
             if values:
                 out[name] = np.asarray(values)
+            elif name in self._ALWAYS:
+                out[name] = np.zeros((0, *self._ALWAYS[name]), bool if name == "in_view" else np.float64)
         return out
 
 

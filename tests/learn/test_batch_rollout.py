@@ -110,3 +110,18 @@ def test_expert_labels_follow_each_rows_own_warm_start(world):
     alone = labeled([4])
     assert len(together[4].expert_cmds) == len(alone[4].expert_cmds) > 1
     np.testing.assert_array_equal(np.asarray(together[4].expert_cmds), np.asarray(alone[4].expert_cmds))
+
+
+def test_a_row_that_starts_in_collision_ends_at_once_with_empty_logs(world):
+    scene, field, camera, renderer, backend, model = world
+    torch.set_num_threads(1)
+    target = scene.targets[0]
+    crashed = Episode(scene, target, frames.hover_state([1.0, 1.0, -1.0], 0.0), field=field, camera=camera,
+                      max_steps=10)  # below the floor: outside the bounds is a collision
+    assert crashed.done and crashed.outcome == "collision"
+    logs = fly_policy_batch([crashed, _episode(world, 1, max_steps=5)], model, backend,
+                            [target.query, scene.targets[1].query], renderer=renderer)
+    empty = logs[0].arrays()
+    assert logs[0].outcome == "collision"
+    assert empty["times"].shape == (0,) and empty["true_states"].shape == (0, 10) and empty["in_view"].dtype == bool
+    assert len(logs[1].times) == 5
