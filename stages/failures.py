@@ -55,6 +55,8 @@ def run(ctx):
     episode = 0
     for source, indices, results in (("pilot", hard, [pilots[i] for i in hard]), ("expert", hard, experts)):
         for i, res in zip(indices, results):
+            if len(res["times"]) == 0:
+                continue  # started in collision: no transition to learn from
             feats = res["head_features"].astype(np.float32)
             n = len(feats)
             rewards, terminals = step_rewards(res["in_view"], res["outcome"])
@@ -73,7 +75,7 @@ def run(ctx):
     if not hard:
         ctx.log.warning("the policy failed no training branch: the offline dataset is empty")
     out = dict(cols)
-    width = pilots[0]["head_features"].shape[1]
+    width = next((p["head_features"].shape[1] for p in pilots if "head_features" in p), 0)
     for name, parts in arrays.items():
         out[name] = np.concatenate(parts) if parts else np.zeros((0, width if name != "action" else 4), np.float32)
     write_table(ctx.output("offline"), out)
