@@ -191,24 +191,23 @@ class Project:
             self._closure_memo[memo_key] = found
         return found
 
-    def _extra_code(self, stage: Stage) -> list[str]:
-        out: list[str] = []
+    def _extra_code(self, stage: Stage) -> dict[str, str]:
+        """{relpath: sha256} of the files and folders the stage lists in `code:`."""
+        out: dict[str, str] = {}
         for rel in stage.code:
             if rel not in self._code_memo:
                 self._code_memo[rel] = self._hash_code_path(rel)
-            out.extend(self._code_memo[rel])
+            out.update(self._code_memo[rel])
         return out
 
     def code_hashes(self, stage: Stage) -> dict[str, str]:
         """{relpath: sha256} of the traced closure plus the stage's extra `code:` files."""
-        self._extra_code(stage)
-        out: dict[str, str] = {}
-        for rel in stage.code:
-            out.update(self._code_memo[rel])
-        cache = self.store.stat_cache
+        out = self._extra_code(stage)
         for rel in self.closure(stage).files:
             if rel not in out:
-                out[rel] = cache.hash(self.root / rel)
+                # Hashed (stat-cached) when each key is built: a file edited during a run makes
+                # the later stages' keys follow what they import.
+                out[rel] = self.store.stat_cache.hash(self.root / rel)
         return dict(sorted(out.items()))
 
     def file_params(self, stage: Stage) -> dict[str, dict | None]:
