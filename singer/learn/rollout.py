@@ -51,8 +51,9 @@ class PolicyEpisodeLog:
 def fly_policy(episode, runtime, backend, query: str, *, expert=None, reference=None, expert_params=None,
                expert_executes=None, keep_images: bool = False, keep_features: bool = False) -> PolicyEpisodeLog:
     """Fly one episode with the policy: `fly_policy_batch` with a batch of one (the same code
-    path). `expert_executes(step) -> bool` mixes in the expert (beta); `expert_params` are the
-    dynamics the labeling expert assumes (the plant's own: privileged)."""
+    path). Only `runtime.model` is used: the episode keeps its history in the batch runtime,
+    not in `runtime`. `expert_executes(step) -> bool` mixes in the expert (beta);
+    `expert_params` are the dynamics the labeling expert assumes (the plant's own: privileged)."""
     return fly_policy_batch([episode], runtime.model, backend, [query], expert=expert,
                             references=[reference] if reference is not None else None,
                             expert_params=[expert_params], expert_executes=[expert_executes],
