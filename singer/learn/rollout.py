@@ -64,7 +64,7 @@ def _render_rows(renderer, episodes, true_states: np.ndarray, rows: np.ndarray, 
     """(rgb (R, H, W, 3) uint8, label weights (R, H, W, L) or None) of the running rows: one
     `render_states` call when the renderer batches, else frame by frame."""
     if renderer is not None and hasattr(renderer, "render_states"):
-        batch = renderer.render_states(true_states[rows])
+        batch = renderer.render_states(true_states[rows], labels=need_weights)
         rgb = np.clip(np.rint(batch.rgb * 255.0), 0, 255).astype(np.uint8)  # as Frame.rgb_uint8
         return rgb, (batch.label_weights if need_weights else None)
     frames = [renderer.render_state(true_states[i]) if renderer is not None else episodes[i].observe().frame

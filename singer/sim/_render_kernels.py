@@ -354,7 +354,8 @@ def _composite_row(acc, ly, label_row, dx0, half_a, row_b, row_power, opacity, c
         acc[ly, ACC_G, i] += w * cg
         acc[ly, ACC_B, i] += w * cb
         acc[ly, ACC_DEPTH, i] += w * z
-        acc[ly, label_row, i] += w
+        if label_row >= 0:  # loop-invariant: LLVM unswitches it, the label-free loop does less
+            acc[ly, label_row, i] += w
         finished += np.float32(1.0) if stop else np.float32(0.0)
     return finished
 
@@ -401,11 +402,13 @@ def _composite_tile(t, acc, row_alive, used, records, tile_offsets, tile_ids, ti
         cb = records[g, R_CB]
         half_c = np.float32(-0.5) * records[g, R_CC]
         opacity = records[g, R_OPACITY]
-        label = int(records[g, R_LABEL])
-        label_row = ACC_LABELS + label
-        if not used[label]:
-            used[label] = True
-            acc[:, label_row, :] = 0.0
+        label_row = -1  # no label sums when the caller asked for none (label_weights (H, W, 0))
+        if n_labels > 0:
+            label = int(records[g, R_LABEL])
+            label_row = ACC_LABELS + label
+            if not used[label]:
+                used[label] = True
+                acc[:, label_row, :] = 0.0
         dx0 = np.float32(x_begin) - px
         # Row by row, the x interval where power >= power_min (alpha can reach 1/255):
         # roots of half_a dx^2 + row_b dx + row_power - power_min, widened a little.

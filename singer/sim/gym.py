@@ -298,7 +298,7 @@ class NavBatch:
         obs = [e.observe() for e in self.episodes]
         true_states = np.stack([o.true_state for o in obs])
         states = np.stack([o.state for o in obs]).astype(np.float32)
-        batch = self.renderer.render_states(true_states)
+        batch = self.renderer.render_states(true_states, labels=self._needs_weights)
         rgb = np.clip(np.rint(batch.rgb * 255.0), 0, 255).astype(np.uint8)  # as Frame.rgb_uint8
         weights = batch.label_weights if self._needs_weights else None
         heat = self.backend.heatmaps_rows(rgb, weights, self.row_queries)

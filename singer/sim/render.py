@@ -402,11 +402,12 @@ class SplatRenderer:
                      label_weights=np.empty((h, w, self.num_labels), np.float32),
                      alpha=np.empty((h, w), np.float32))
 
-    def new_batch(self, size: int) -> FrameBatch:
-        """Output arrays for `size` frames, for `render_states(..., out=batch)`."""
+    def new_batch(self, size: int, *, labels: bool = True) -> FrameBatch:
+        """Output arrays for `size` frames, for `render_states(..., out=batch)`; without
+        `labels` the label weights have no channels (B, H, W, 0)."""
         h, w, b = self.camera.height, self.camera.width, int(size)
         return FrameBatch(rgb=np.empty((b, h, w, 3), np.float32), depth=np.empty((b, h, w), np.float32),
-                          label_weights=np.empty((b, h, w, self.num_labels), np.float32),
+                          label_weights=np.empty((b, h, w, self.num_labels if labels else 0), np.float32),
                           alpha=np.empty((b, h, w), np.float32), stats=np.zeros((b, 3), np.int64))
 
     def render_state(self, state: np.ndarray, out: Frame | None = None, *,
@@ -462,16 +463,18 @@ class SplatRenderer:
         return frame
 
     def render_states(self, states: np.ndarray, out: FrameBatch | None = None, *,
-                      cull: bool | None = None) -> FrameBatch:
+                      cull: bool | None = None, labels: bool = True) -> FrameBatch:
         """Render the onboard cameras of drones in `states` (B, 10) in one call: frame i is
-        `render_state(states[i])` exactly. `out` (from `new_batch(B)`) is overwritten."""
+        `render_state(states[i])` exactly. `out` (from `new_batch(B)`) is overwritten.
+        labels=False skips the label weights (about 15 % of the compositing work); rgb,
+        depth and alpha are the same bits either way."""
         cam_pos, r_wc = camera_poses(states)
-        return self.render_poses(cam_pos, r_wc, out=out, cull=cull)
+        return self.render_poses(cam_pos, r_wc, out=out, cull=cull, labels=labels)
 
     render_batch = render_states
 
     def render_poses(self, cam_pos, r_wc, out: FrameBatch | None = None, *,
-                     cull: bool | None = None) -> FrameBatch:
+                     cull: bool | None = None, labels: bool = True) -> FrameBatch:
         """Render B cameras at `cam_pos` (B, 3) with rotations `r_wc` (B, 3, 3) in one call.
 
         cpu: one numba call, parallel over frames on `threads` threads (numba's current
@@ -482,21 +485,26 @@ class SplatRenderer:
         b = cam_pos.shape[0]
         h, w = self.camera.height, self.camera.width
         if out is None:
-            out = self.new_batch(b)
-        elif (out.rgb.shape != (b, h, w, 3) or out.label_weights.shape != (b, h, w, self.num_labels)
+            out = self.new_batch(b, labels=labels)
+        elif (out.rgb.shape != (b, h, w, 3) or out.label_weights.shape != (b, h, w, self.num_labels if labels else 0)
               or out.depth.shape != (b, h, w) or out.alpha.shape != (b, h, w) or out.stats.shape != (b, 3)):
             raise ValueError("output batch does not match the number of poses, this renderer's size "
                              "or label count")
         if self.backend == "gsplat":
             for i in range(b):
-                self.render(cam_pos[i], r_wc[i], out=out[i])
+                if labels:
+                    self.render(cam_pos[i], r_wc[i], out=out[i])
+                    continue
+                frame = self.render(cam_pos[i], r_wc[i])
+                for name in ("rgb", "depth", "alpha"):
+                    getattr(out, name)[i] = getattr(frame, name)
             out.stats[...] = 0
             return out
         if b == 0:
             return out
         cull = self.cull if cull is None else bool(cull)
         arrays = (out.rgb, out.depth, out.alpha, out.label_weights, out.stats)
-        target = out if all(_c_array(a) for a in arrays) else self.new_batch(b)
+        target = out if all(_c_array(a) for a in arrays) else self.new_batch(b, labels=labels)
         r_cw = np.ascontiguousarray(np.swapaxes(r_wc, 1, 2))
         import numba
 

@@ -360,3 +360,22 @@ def test_gsplat_intrinsics_put_cpu_pixel_centres_at_half_integers():
         # ... land on gsplat's pixel centres (u + 0.5, v + 0.5) under the K passed to gsplat.
         h = points @ k.T
         np.testing.assert_allclose(h[:, :2] / h[:, 2:], np.stack([u + 0.5, v + 0.5], 1), atol=1e-9)
+
+
+@pytest.mark.parametrize("threads", [1, 2])
+def test_batch_without_labels_gives_the_same_pixels(room, threads):
+    if threads > numba.config.NUMBA_NUM_THREADS:
+        pytest.skip("needs 2 numba threads")
+    states = np.concatenate([room_states(4), np.stack(list(ROOM_POSES.values())[:4])])
+    renderer = SplatRenderer(room, Camera.scaled(64, 36), threads=threads)
+    full = renderer.render_states(states)
+    bare = renderer.render_states(states, labels=False)
+    assert bare.label_weights.shape == (len(states), 36, 64, 0)
+    assert full.label_weights.sum() > 0  # the room's labels are really composited when asked for
+    for name in ("rgb", "depth", "alpha", "stats"):
+        assert np.array_equal(getattr(bare, name), getattr(full, name)), name
+    # A labelled `out` does not fit a label-free call, and the other way round.
+    with pytest.raises(ValueError, match="output batch"):
+        renderer.render_states(states, out=renderer.new_batch(len(states)), labels=False)
+    with pytest.raises(ValueError, match="output batch"):
+        renderer.render_states(states, out=renderer.new_batch(len(states), labels=False))
