@@ -253,6 +253,9 @@ def segment(model, rgb: np.ndarray, query_embeds: np.ndarray, *, batch_size: int
     out = np.empty(rgb.shape[:3], dtype=np.float32)
     was_training = model.training
     model.eval()
+    # Frames arrive channels_last (an NHWC array permuted); weights in the same layout spare
+    # oneDNN a reorder per call. In place and value-preserving; saving writes contiguous tensors.
+    model.to(memory_format=torch.channels_last)
     try:
         with torch.no_grad():
             for start in range(0, rgb.shape[0], batch_size):
