@@ -71,6 +71,8 @@ bc:
   lr: 1.0e-4
   batch_size: 64
   val_fraction: 0.15
+  precision: auto            # auto = bf16 autocast + channels_last where the CPU supports bf16 (AMX / AVX-512
+                             # BF16), else fp32 | fp32 | bf16 (an error where unsupported)
 
 dagger:
   rounds: 12
@@ -79,6 +81,7 @@ dagger:
   rollouts_per_round: 30
   val_rollouts: 15
   beta: 0.0                  # probability that the expert executes; 0 = pure policy (the paper)
+  precision: auto            # as bc.precision
 
 failures:
   max_hard: 17               # hard branches kept (the paper's 17)

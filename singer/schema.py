@@ -14,6 +14,7 @@ from dataclasses import dataclass, field
 from typing import Literal
 
 HeatmapBackend = Literal["similarity", "learned", "clipseg"]  # singer.perception.backend.BACKENDS
+Precision = Literal["auto", "fp32", "bf16"]  # singer.learn.bc.PRECISIONS
 
 
 def _ge(bound):
@@ -138,6 +139,7 @@ class BC:
     lr: float = _gt(0.0)
     batch_size: int = _ge(1)
     val_fraction: float = _split_fraction()
+    precision: Precision = field()  # auto: bf16 autocast + channels_last where the CPU has bf16
 
 
 @dataclass
@@ -150,6 +152,7 @@ class Dagger:
     rollouts_per_round: int = _ge(1)
     val_rollouts: int = _ge(1)
     beta: float = _fraction()  # a probability
+    precision: Precision = field()
 
 
 @dataclass

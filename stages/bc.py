@@ -19,7 +19,7 @@ def curve_logger(ctx, phase: str):
 def run(ctx):
     import torch
 
-    from singer.learn.bc import peak_rss_mb, train_command, train_history_net
+    from singer.learn.bc import peak_rss_mb, resolve_precision, train_command, train_history_net
     from singer.learn.data import read_branch_ids, split_branches
     from singer.policy.io import save_policy
     from singer.policy.svnet import SVNet, SVNetConfig
@@ -40,8 +40,10 @@ def run(ctx):
     curves = train_history_net(model, h_train, h_val, int(cfg.history_epochs), progress=curve_logger(ctx, "history"),
                                seed=ctx.seed)
     c_train, c_val = training_streams(samples, heatmaps, **common)
+    precision = resolve_precision(str(cfg.precision))
+    ctx.log.info("command training in %s", precision)
     _, command_curves = train_command(model, c_train, c_val, epochs=int(cfg.epochs), lr=float(cfg.lr),
-                                      progress=curve_logger(ctx, "command"), seed=ctx.seed)
+                                      progress=curve_logger(ctx, "command"), seed=ctx.seed, precision=precision)
     curves += command_curves
     variant = ctx.variant or ""
     save_policy(model, ctx.output("weights"), ctx.output("config"),
@@ -52,5 +54,5 @@ def run(ctx):
         "val_loss": [float(r["val_loss"]) for r in curves]})
     command = [r for r in curves if r["phase"] == "command"]
     ctx.summary.update(first_val_loss=command[0]["val_loss"], best_val_loss=min(r["val_loss"] for r in command),
-                       epochs=len(command), train_branches=len(train_ids), val_branches=len(val_ids),
+                       epochs=len(command), precision=precision, train_branches=len(train_ids), val_branches=len(val_ids),
                        peak_rss_mb=peak_rss_mb())

@@ -42,6 +42,7 @@ def write_round_data(out_dir, results: list[dict], jobs: list[dict], first_id: i
 def run(ctx):
     import torch
 
+    from singer.learn.bc import resolve_precision
     from singer.learn.dagger import choose_best_round, retrain_command_head
     from singer.learn.data import read_branch_ids, split_branches
     from singer.policy.io import load_policy, save_policy
@@ -86,7 +87,8 @@ def run(ctx):
             train, val = training_streams(samples, heatmaps, image_kind=model.config.image_kind, image_size=image_size,
                                  batch_size=64, seed=ctx.seed + r, train_ids=train_ids, val_ids=val_ids,
                                  images_once=True)
-            _, curves = retrain_command_head(model, train, val, epochs=int(cfg.epochs), lr=float(cfg.lr), seed=ctx.seed + r)
+            _, curves = retrain_command_head(model, train, val, epochs=int(cfg.epochs), lr=float(cfg.lr), seed=ctx.seed + r,
+                                             precision=resolve_precision(str(cfg.precision)))
             save_policy(model, out / "policy.safetensors", out / "policy.json",
                         {"stage": "dagger", "variant": ctx.variant or "", "round": r})
             success, collision = validate({"weights": str(out / "policy.safetensors"), "config": str(out / "policy.json")}, r)

@@ -7,6 +7,12 @@ Determinism: training seeds torch's global RNG from `seed` (dropout masks) and r
 `torch.use_deterministic_algorithms(True, warn_only=True)`; on the CPU that makes a run
 repeatable for a given seed *and thread count*: fixing `torch.set_num_threads` is the
 caller's job, because float reductions split differently over threads.
+
+Precision: `precision="bf16"` trains under bf16 autocast with the vision encoder and images
+in channels_last, where oneDNN runs SqueezeNet's convolutions on AMX / AVX-512 BF16 (about
+1.4x the fp32 samples/s on the 2-core machine, see `python -m bench policy`); weights, Adam
+state and losses stay fp32. `"auto"` picks bf16 where the CPU (or GPU) supports it, else fp32.
+Both are deterministic run to run for a seed and thread count.
 """
 
 from __future__ import annotations
@@ -51,12 +57,58 @@ def deterministic(seed: int):
         torch.use_deterministic_algorithms(previous, warn_only=previous_warn)
 
 
-def _to(batch: dict[str, torch.Tensor], device: torch.device) -> dict[str, torch.Tensor]:
-    return {k: v.to(device, non_blocking=True) for k, v in batch.items()}
+PRECISIONS = ("auto", "fp32", "bf16")
+
+
+def bf16_supported(device: str | torch.device = "cpu") -> bool:
+    """Whether bf16 autocast runs natively on `device` (CPU: oneDNN's bf16 path, which needs
+    AVX-512 BF16 / AMX or at least AVX-512; CUDA: the GPU's bf16 support)."""
+    device = torch.device(device)
+    if device.type == "cuda":
+        return bool(torch.cuda.is_available() and torch.cuda.is_bf16_supported())
+    if device.type != "cpu":
+        return False
+    try:
+        return bool(torch.ops.mkldnn._is_mkldnn_bf16_supported())
+    except (AttributeError, RuntimeError):  # a torch built without oneDNN
+        return False
+
+
+def resolve_precision(precision: str, device: str | torch.device = "cpu") -> str:
+    """"fp32" or "bf16" for a requested precision (one of PRECISIONS) on `device`."""
+    if precision not in PRECISIONS:
+        raise ValueError(f"precision must be one of {PRECISIONS}, got {precision!r}")
+    if precision == "fp32":
+        return "fp32"
+    supported = bf16_supported(device)
+    if precision == "bf16" and not supported:
+        raise ValueError(f"precision bf16: this {torch.device(device).type} has no bf16 support "
+                         "(use precision=auto or fp32)")
+    return "bf16" if supported else "fp32"
+
+
+def _autocast(precision: str, device: torch.device):
+    if precision == "bf16":
+        return torch.autocast(device.type, dtype=torch.bfloat16)
+    return contextlib.nullcontext()
+
+
+def _set_memory_format(model: SVNet, precision: str) -> None:
+    """channels_last for the vision encoder under bf16 (oneDNN's fast layout), else the default."""
+    fmt = torch.channels_last if precision == "bf16" else torch.contiguous_format
+    model.vision.encoder.to(memory_format=fmt)
+
+
+def _to(batch: dict[str, torch.Tensor], device: torch.device, precision: str = "fp32") -> dict[str, torch.Tensor]:
+    out = {k: v.to(device, non_blocking=True) for k, v in batch.items()}
+    if precision == "bf16" and "image" in out:
+        out["image"] = out["image"].contiguous(memory_format=torch.channels_last)
+    return out
 
 
 def state_dict_copy(module: nn.Module) -> dict[str, torch.Tensor]:
-    return {k: v.detach().to("cpu").clone() for k, v in module.state_dict().items()}
+    """A CPU copy in the default (contiguous) layout, whatever layout training used."""
+    return {k: v.detach().to("cpu").clone(memory_format=torch.contiguous_format) for k, v in module.state_dict().items()}
 
 
 def _check_finite(loss: torch.Tensor, phase: str, epoch: int, where: str) -> None:
@@ -91,7 +143,7 @@ class FrozenVisionCache:
             with torch.no_grad():
                 feats = self.model.vision(batch["image"][sel], batch["vision_state"][sel])
             for j, i in enumerate(missing):
-                self._features[ids[i]] = feats[j].clone()
+                self._features[ids[i]] = feats[j].to(torch.float32, copy=True)  # one dtype whatever the autocast
         return torch.stack([self._features[s] for s in ids])
 
 
@@ -109,17 +161,20 @@ def _device_of(model: nn.Module) -> torch.device:
 
 
 def _mean_squared_error(model: SVNet, stream: Iterable[dict[str, torch.Tensor]],
-                        predict: Callable[[dict[str, torch.Tensor]], tuple[torch.Tensor, torch.Tensor]]) -> float:
+                        predict: Callable[[dict[str, torch.Tensor]], tuple[torch.Tensor, torch.Tensor]],
+                        precision: str = "fp32") -> float:
     """Per-element MSE of `predict(batch) -> (prediction, target)` over the stream, eval mode,
-    on the model's device; the model's train/eval mode is restored after."""
+    on the model's device, forwards under `precision` ("fp32" | "bf16", resolved); the
+    model's train/eval mode is restored after."""
     was_training = model.training
     model.eval()
     device = _device_of(model)
     total, count = 0.0, 0
     with torch.no_grad():
         for batch in stream:
-            pred, target = predict(_to(batch, device))
-            total += float(nn.functional.mse_loss(pred, target, reduction="sum"))
+            with _autocast(precision, device):
+                pred, target = predict(_to(batch, device, precision))
+            total += float(nn.functional.mse_loss(pred.float(), target.float(), reduction="sum"))
             count += target.numel()
     model.train(was_training)
     if count == 0:
@@ -127,10 +182,13 @@ def _mean_squared_error(model: SVNet, stream: Iterable[dict[str, torch.Tensor]],
     return total / count
 
 
-def evaluate_command_loss(model: SVNet, stream: Iterable[dict[str, torch.Tensor]], cache: FrozenVisionCache | None = None) -> float:
+def evaluate_command_loss(model: SVNet, stream: Iterable[dict[str, torch.Tensor]], cache: FrozenVisionCache | None = None,
+                          precision: str = "fp32") -> float:
     """Mean squared error (per element) of the commands against the expert's, eval mode,
-    on the model's device."""
-    return _mean_squared_error(model, stream, lambda batch: (_command_output(model, batch, cache), batch["target"]))
+    on the model's device, under `precision` (one of PRECISIONS)."""
+    precision = resolve_precision(precision, _device_of(model))
+    return _mean_squared_error(model, stream, lambda batch: (_command_output(model, batch, cache), batch["target"]),
+                               precision)
 
 
 def evaluate_history_loss(model: SVNet, stream: Iterable[dict[str, torch.Tensor]]) -> float:
@@ -153,10 +211,13 @@ def _fit_best_epoch(
     seed: int,
     phase: str,
     device: torch.device | str,
+    precision: str = "fp32",
 ) -> tuple[dict[str, torch.Tensor], list[dict]]:
     """Adam over `params` for `epochs`; `training_loss(batch) -> (loss, rows)` per batch,
     `validation_loss(stream)` per epoch. Loads the best-validation weights into `trained` and
-    returns them (on the CPU) with the curve rows {phase, epoch, train_loss, val_loss}."""
+    returns them (on the CPU) with the curve rows {phase, epoch, train_loss, val_loss}.
+    `precision` ("fp32" | "bf16", resolved) sets the autocast of the training forwards."""
+    device = torch.device(device)
     curves: list[dict] = []
     with deterministic(seed):
         opt = torch.optim.Adam(params, lr=lr)
@@ -165,7 +226,8 @@ def _fit_best_epoch(
             trained.train()
             total, count = 0.0, 0
             for batch in train_stream_factory(epoch):
-                loss, n = training_loss(_to(batch, device))
+                with _autocast(precision, device):
+                    loss, n = training_loss(_to(batch, device, precision))
                 _check_finite(loss, phase, epoch, "training")
                 opt.zero_grad(set_to_none=True)
                 loss.backward()
@@ -230,6 +292,7 @@ def train_command(
     phase: str = "command",
     cache_frozen_vision: bool = True,
     device: str | torch.device = "cpu",
+    precision: str = "fp32",
 ) -> tuple[dict[str, torch.Tensor], list[dict]]:
     """MSE to the expert command with Adam over the vision and command parts (the history net
     is never updated here: it is frozen first). With freeze_vision the vision encoder is
@@ -240,10 +303,12 @@ def train_command(
     With the vision part frozen and cache_frozen_vision, its features are computed once per
     sample_id for the whole call (see FrozenVisionCache): a DAgger retrain of 10 epochs then
     costs about one vision pass. Sample ids must be unique across the streams' rows.
-    The model is moved to `device`; the returned state dict is on the CPU."""
+    The model is moved to `device`; the returned state dict is on the CPU. `precision`: one
+    of PRECISIONS (see the module docstring); the model is left in the default layout."""
     if epochs < 1:
         raise ValueError(f"epochs must be >= 1, got {epochs}")
     device = torch.device(device)
+    precision = resolve_precision(precision, device)
     model.to(device)
     model.freeze_history()
     if freeze_vision:
@@ -257,9 +322,13 @@ def train_command(
         out = _command_output(model, batch, cache)
         return nn.functional.mse_loss(out, batch["target"]), batch["target"].shape[0]
 
-    best_state, curves = _fit_best_epoch(
-        model, params, train_stream_factory, val_stream_factory, training_loss,
-        lambda stream: evaluate_command_loss(model, stream, cache),
-        epochs=epochs, lr=lr, progress=progress, seed=seed, phase=phase, device=device)
+    _set_memory_format(model, precision)
+    try:
+        best_state, curves = _fit_best_epoch(
+            model, params, train_stream_factory, val_stream_factory, training_loss,
+            lambda stream: evaluate_command_loss(model, stream, cache, precision),
+            epochs=epochs, lr=lr, progress=progress, seed=seed, phase=phase, device=device, precision=precision)
+    finally:
+        _set_memory_format(model, "fp32")
     model.eval()
     return best_state, curves

@@ -90,6 +90,7 @@ def retrain_command_head(
     seed: int = 0,
     cache_frozen_vision: bool = True,
     device: str | torch.device = "cpu",
+    precision: str = "fp32",
 ) -> tuple[dict[str, torch.Tensor], list[dict]]:
     """One DAgger round's retrain on the aggregated data: vision encoder and history net
     frozen, only the command head learns (paper: 10 epochs, lr 2e-5). Curve rows carry
@@ -98,4 +99,4 @@ def retrain_command_head(
     load_images=(epoch == 1) to skip decoding images afterwards."""
     return train_command(model, train_stream_factory, val_stream_factory, epochs=epochs, lr=lr,
                          freeze_vision=True, progress=progress, seed=seed, phase="dagger",
-                         cache_frozen_vision=cache_frozen_vision, device=device)
+                         cache_frozen_vision=cache_frozen_vision, device=device, precision=precision)
