@@ -78,7 +78,8 @@ def fly_policy_batch(episodes, model, backend, queries, *, renderer=None, expert
                      timings: dict | None = None) -> list[PolicyEpisodeLog]:
     """Fly B episodes in lockstep: per control step one render call for the running drones,
     one heatmap call, one centroid-feature call and one SV-Net forward for the batch, then
-    the MPC labels (one warm-started solve per labeled drone) and each episode's step.
+    the MPC labels (one warm-started solve per labeled drone) and one compiled step of every
+    running drone (`singer.sim.episode.step_batch`: dynamics, collision, line of sight).
 
     `renderer`: renders the frames (`render_states` for a batch when it has one); None uses
     each episode's own renderer. `references[i]` (or None) is what the expert tracks for row
@@ -97,6 +98,7 @@ def fly_policy_batch(episodes, model, backend, queries, *, renderer=None, expert
     from singer.perception.colormap import turbo
     from singer.perception.features import centroid_features_batch
     from singer.policy.runtime import PolicyBatchRuntime
+    from singer.sim.episode import step_batch
 
     size = len(episodes)
     if size == 0:
@@ -149,7 +151,8 @@ def fly_policy_batch(episodes, model, backend, queries, *, renderer=None, expert
         spent["heatmap"] += t2 - t1
         spent["features"] += t3 - t2
         spent["policy"] += t4 - t3
-        for i in rows:
+        executed_rows = np.empty((len(rows), commands.shape[1]))
+        for k, i in enumerate(rows):
             log = logs[i]
             u = commands[i]
             executed = u
@@ -176,15 +179,18 @@ def fly_policy_batch(episodes, model, backend, queries, *, renderer=None, expert
                 log.heatmap_turbo.append(colored[i].copy())  # a view would pin the whole batch
             if keep_features[i]:
                 log.head_features.append(head[i])
-            t6 = clock()
-            info = episodes[i].step(executed)
-            log.in_view.append(bool(info.target_in_view))
+            executed_rows[k] = executed
+        t6 = clock()
+        # One compiled call steps every running drone (dynamics, collision, line of sight).
+        infos = step_batch([episodes[i] for i in rows], executed_rows)
+        for i, info in zip(rows, infos):
+            logs[i].in_view.append(bool(info.target_in_view))
             if info.done:
                 active[i] = False
             else:
                 obs = episodes[i].observe()  # renders only when the episode has its own renderer
                 states[i], true_states[i], ts[i] = obs.state, obs.true_state, obs.t
-            spent["step"] += clock() - t6
+        spent["step"] += clock() - t6
     for log, ep in zip(logs, episodes):
         log.outcome = ep.outcome
         log.final_distance = float(ep.final_distance)

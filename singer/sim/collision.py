@@ -63,6 +63,9 @@ def _clearance_kernel_py(flat, params, x, y, z):
     return c0 * (1 - tx) + c1 * tx
 
 
+# The same function inlined into other compiled kernels (the batched episode step).
+clearance_jit = numba.njit(cache=True, inline="always")(_clearance_kernel_py)
+
 _KERNEL_SIGNATURE = "float64(float32[::1], float64[::1], float64, float64, float64)"
 _compiled_kernel = None
 
@@ -113,6 +116,7 @@ class DistanceField:
             raise ValueError(f"bounds {bounds.tolist()} are not inside the grid "
                              f"[{self.origin.tolist()}, {grid_high.tolist()}]")
         self._scalar = None
+        self._kernel_arrays = None
 
     # ------------------------------------------------------------------ construction
     @classmethod
@@ -197,11 +201,18 @@ class DistanceField:
             self._scalar = self._make_scalar()
         return self._scalar(x, y, z)
 
+    def kernel_arrays(self) -> tuple[np.ndarray, np.ndarray]:
+        """(flat float32 grid, float64 params) as the compiled clearance kernels take them:
+        params = bounds lo (3), bounds hi (3), origin (3), 1 / voxel, grid shape (3)."""
+        if self._kernel_arrays is None:
+            nx, ny, nz = self.grid.shape
+            params = np.array([*self.bounds[0], *self.bounds[1], *self.origin, 1.0 / self.voxel, nx, ny, nz],
+                              dtype=np.float64)
+            self._kernel_arrays = (np.ascontiguousarray(self.grid.ravel(), dtype=np.float32), params)
+        return self._kernel_arrays
+
     def _make_scalar(self):
-        flat = self.grid.ravel()
-        nx, ny, nz = self.grid.shape
-        params = np.array([*self.bounds[0], *self.bounds[1], *self.origin, 1.0 / self.voxel, nx, ny, nz],
-                          dtype=np.float64)
+        flat, params = self.kernel_arrays()
         kernel = _clearance_kernel()
 
         def clearance_at(x, y, z):

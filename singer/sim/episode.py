@@ -33,12 +33,15 @@ depend on whether the episode rendered images.
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import Sequence
 
+import numba
 import numpy as np
 
 from singer.sim import frames
 from singer.sim.camera import Camera
-from singer.sim.dynamics import QuadParams, saturate, step as dynamics_step
+from singer.sim.collision import clearance_jit
+from singer.sim.dynamics import _NO_DISTURBANCE, QuadParams, _rk4_hold, _saturate_core
 from singer.sim.scene import Scene, Target
 
 OUTCOMES = ("success", "collision", "timeout", "out_of_sight")
@@ -84,6 +87,101 @@ def target_radius(scene: Scene, target: Target, percentile: float = 95.0) -> flo
         return 0.0
     d = np.linalg.norm(np.asarray(scene.means, dtype=np.float64)[mask] - np.asarray(target.centroid), axis=1)
     return float(np.percentile(d, percentile))
+
+
+# ---------------------------------------------------------------------------- compiled step
+# One compiled call advances B episodes: saturation, the RK4 hold, the collision test, the
+# distance and the target-in-view test with its line of sight. An episode alone is a batch of
+# one through the same code, so its outcome never depends on what it was batched with.
+_OFFSET = frames.CAMERA_OFFSET_BODY.copy()
+_BODY_FROM_CAMERA = frames.BODY_FROM_CAMERA.copy()
+
+
+@numba.njit(cache=True)
+def _judge(x, flat, fparams, centroid, exclusion, camera, radius, los_resolution, los_clearance):
+    """(collision, distance to the centroid, target in view) at state x (10,).
+
+    camera = (fx, fy, cx, cy, width, height, near). In view: the centroid projects inside the
+    image in front of the camera, and the segment camera -> centroid, sampled every
+    `los_resolution` up to `exclusion` short of the centroid, keeps `los_clearance` wherever
+    it lies inside the bounds (bounds do not occlude)."""
+    px, py, pz = x[0], x[1], x[2]
+    collision = clearance_jit(flat, fparams, px, py, pz) < radius or not (
+        fparams[0] <= px <= fparams[3] and fparams[1] <= py <= fparams[4] and fparams[2] <= pz <= fparams[5])
+    dx0 = px - centroid[0]
+    dy0 = py - centroid[1]
+    dz0 = pz - centroid[2]
+    distance = np.sqrt(dx0 * dx0 + dy0 * dy0 + dz0 * dz0)
+    w, qx, qy, qz = x[6], x[7], x[8], x[9]
+    r = np.empty((3, 3))
+    r[0, 0] = 1 - 2 * (qy * qy + qz * qz)
+    r[0, 1] = 2 * (qx * qy - w * qz)
+    r[0, 2] = 2 * (qx * qz + w * qy)
+    r[1, 0] = 2 * (qx * qy + w * qz)
+    r[1, 1] = 1 - 2 * (qx * qx + qz * qz)
+    r[1, 2] = 2 * (qy * qz - w * qx)
+    r[2, 0] = 2 * (qx * qz - w * qy)
+    r[2, 1] = 2 * (qy * qz + w * qx)
+    r[2, 2] = 1 - 2 * (qx * qx + qy * qy)
+    cam = np.empty(3)
+    for i in range(3):
+        cam[i] = x[i] + r[i, 0] * _OFFSET[0] + r[i, 1] * _OFFSET[1] + r[i, 2] * _OFFSET[2]
+    offset = np.empty(3)
+    for i in range(3):
+        offset[i] = centroid[i] - cam[i]
+    # camera coordinates: (R_wb B)^T offset = B^T (R_wb^T offset)
+    body = np.empty(3)
+    for j in range(3):
+        body[j] = r[0, j] * offset[0] + r[1, j] * offset[1] + r[2, j] * offset[2]
+    pc = np.empty(3)
+    for j in range(3):
+        pc[j] = _BODY_FROM_CAMERA[0, j] * body[0] + _BODY_FROM_CAMERA[1, j] * body[1] + _BODY_FROM_CAMERA[2, j] * body[2]
+    if pc[2] <= camera[6]:
+        return collision, distance, False
+    u = camera[0] * pc[0] / pc[2] + camera[2]
+    v = camera[1] * pc[1] / pc[2] + camera[3]
+    if not (0.0 <= u <= camera[4] - 1.0 and 0.0 <= v <= camera[5] - 1.0):
+        return collision, distance, False
+    length = np.sqrt(offset[0] * offset[0] + offset[1] * offset[1] + offset[2] * offset[2])
+    free_length = length - exclusion
+    if free_length <= 0.0:
+        return collision, distance, True
+    n = int(np.ceil(free_length / los_resolution)) + 1
+    stop = free_length / length
+    for k in range(n):
+        s = stop * k / (n - 1) if n > 1 else 0.0
+        sx = cam[0] + s * offset[0]
+        sy = cam[1] + s * offset[1]
+        sz = cam[2] + s * offset[2]
+        if not (fparams[0] <= sx <= fparams[3] and fparams[1] <= sy <= fparams[4] and fparams[2] <= sz <= fparams[5]):
+            continue
+        if clearance_jit(flat, fparams, sx, sy, sz) < los_clearance:
+            return collision, distance, False
+    return collision, distance, True
+
+
+@numba.njit(cache=True)
+def _judge_rows(states, flat, fparams, centroids, exclusions, camera, radii, los_resolution, los_clearance,
+                collision, distance, in_view):
+    for b in range(states.shape[0]):
+        c, d, v = _judge(states[b], flat, fparams, centroids[b], exclusions[b], camera, radii[b],
+                         los_resolution[b], los_clearance[b])
+        collision[b] = c
+        distance[b] = d
+        in_view[b] = v
+
+
+@numba.njit(cache=True)
+def _advance_rows(states, commands, accel, disturbances, dt, n_sub, flat, fparams, centroids, exclusions,
+                  camera, radii, los_resolution, los_clearance, applied, out_states, collision, distance, in_view):
+    """Saturate commands[b], hold it for n_sub RK4 steps of dt (disturbances[b] (n_sub, 3) on
+    v'), renormalize q, then judge the new state; for every row b."""
+    for b in range(states.shape[0]):
+        u = _saturate_core(commands[b])
+        applied[b] = u
+        out_states[b] = _rk4_hold(states[b], u, dt, n_sub, accel[b], disturbances[b], True)
+    _judge_rows(out_states, flat, fparams, centroids, exclusions, camera, radii, los_resolution, los_clearance,
+                collision, distance, in_view)
 
 
 class Episode:
@@ -170,13 +268,11 @@ class Episode:
         return noisy
 
     def target_in_view(self, state: np.ndarray) -> bool:
-        cam_pos, r_wc = frames.camera_pose(state)
-        if not self.camera.in_view(self.centroid, cam_pos, r_wc):
-            return False
-        return self.line_of_sight(cam_pos)
+        return self._evaluate(np.asarray(state, dtype=np.float64))[2]
 
     def line_of_sight(self, cam_pos: np.ndarray) -> bool:
-        """Whether the segment camera -> centroid is free of the scene outside the target."""
+        """Whether the segment camera -> centroid is free of the scene outside the target (the
+        same samples as the compiled test in `_judge`, here in numpy, for inspection)."""
         offset = self.centroid - cam_pos
         length = float(np.linalg.norm(offset))
         free_length = length - self.exclusion_radius
@@ -190,11 +286,19 @@ class Episode:
         clearance = self.field.clearance(samples[inside])
         return bool(np.all(clearance >= self.los_clearance))
 
+    def _camera_params(self) -> np.ndarray:
+        c = self.camera
+        return np.array([c.fx, c.fy, c.cx, c.cy, c.width, c.height, c.near], dtype=np.float64)
+
     def _evaluate(self, state: np.ndarray) -> tuple[bool, float, bool]:
-        p = state[frames.POS]
-        collision = bool(self.field.collides(p, radius=self.collision_radius))
-        distance = float(np.linalg.norm(p - self.centroid))
-        return collision, distance, self.target_in_view(state)
+        flat, fparams = self.field.kernel_arrays()
+        collision = np.zeros(1, np.bool_)
+        distance = np.zeros(1)
+        in_view = np.zeros(1, np.bool_)
+        _judge_rows(np.ascontiguousarray(state, dtype=np.float64).reshape(1, -1), flat, fparams, self.centroid[None],
+                    np.array([self.exclusion_radius]), self._camera_params(), np.array([self.collision_radius]),
+                    np.array([self.los_resolution]), np.array([self.los_clearance]), collision, distance, in_view)
+        return bool(collision[0]), float(distance[0]), bool(in_view[0])
 
     # ------------------------------------------------------------------ API
     @property
@@ -217,14 +321,18 @@ class Episode:
                            true_state=self._state.copy(), frame=frame)
 
     def step(self, u) -> StepInfo:
-        """Apply command u (4,) for one control period."""
-        if self.done:
-            raise RuntimeError(f"episode is over ({self._outcome} after {self.step_count} steps); start a new one")
-        u = saturate(u)
-        x = dynamics_step(self._state, u, self.params, model_noise_std=self.model_noise_std, rng=self.rng)
+        """Apply command u (4,) for one control period (a batch of one: see `step_batch`)."""
+        return step_batch([self], np.asarray(u, dtype=np.float64).reshape(1, -1))[0]
+
+    def _model_disturbances(self, n: int) -> np.ndarray:
+        if self.model_noise_std > 0:
+            return self.rng.normal(0.0, self.model_noise_std, size=(n, 3))
+        return np.zeros((n, 3))
+
+    def _record(self, x: np.ndarray, u: np.ndarray, collision: bool, distance: float, in_view: bool) -> StepInfo:
+        """Book the step the compiled kernel computed: logs, settle / sight counters, ending."""
         self._state = x
         self.step_count += 1
-        collision, distance, in_view = self._evaluate(x)
         self._states.append(x.copy())
         self._observed.append(self._noisy(x))
         self._commands.append(u)
@@ -281,3 +389,58 @@ class Episode:
             in_view=np.asarray(self._in_view, dtype=bool),
             collisions=np.asarray(self._collisions, dtype=bool),
         )
+
+
+def step_batch(episodes: Sequence[Episode], commands) -> list[StepInfo]:
+    """Step B running episodes with commands (B, 4) in one compiled call: saturation and the
+    RK4 hold for every drone, then collision, distance and the in-view / line-of-sight test.
+
+    Each row draws its own model and sensor noise from its own episode's rng, in the order a
+    lone `Episode.step` draws it, and the kernel treats rows independently, so an episode's
+    trajectory is the same bits whether it steps alone or in any batch. Episodes must share
+    one distance field (the scene) and camera; other mixes are stepped group by group.
+    """
+    episodes = list(episodes)
+    commands = np.asarray(commands, dtype=np.float64)
+    b = len(episodes)
+    if commands.shape != (b, frames.INPUT_DIM):
+        raise ValueError(f"step_batch needs commands ({b}, {frames.INPUT_DIM}), got {commands.shape}")
+    if b == 0:
+        return []
+    for ep in episodes:
+        if ep.done:
+            raise RuntimeError(f"episode is over ({ep.outcome} after {ep.step_count} steps); start a new one")
+    if not np.all(np.isfinite(commands)):
+        bad = int(np.flatnonzero(~np.all(np.isfinite(commands), axis=1))[0])
+        raise ValueError(f"command contains non-finite values: {commands[bad]}")
+    groups: dict = {}
+    for i, ep in enumerate(episodes):
+        groups.setdefault((id(ep.field), ep.camera), []).append(i)
+    infos: list = [None] * b
+    for rows in groups.values():
+        for i, info in zip(rows, _step_group([episodes[i] for i in rows], commands[rows])):
+            infos[i] = info
+    return infos
+
+
+def _step_group(episodes: list[Episode], commands: np.ndarray) -> list[StepInfo]:
+    b = len(episodes)
+    n_sub = frames.STEPS_PER_COMMAND
+    first = episodes[0]
+    flat, fparams = first.field.kernel_arrays()
+    states = np.stack([ep._state for ep in episodes])
+    accel = np.array([ep.params.accel_per_thrust for ep in episodes])
+    disturbances = np.stack([ep._model_disturbances(n_sub) for ep in episodes]) if any(
+        ep.model_noise_std > 0 for ep in episodes) else np.broadcast_to(_NO_DISTURBANCE[:n_sub], (b, n_sub, 3))
+    applied = np.empty((b, frames.INPUT_DIM))
+    out = np.empty_like(states)
+    collision = np.empty(b, np.bool_)
+    distance = np.empty(b)
+    in_view = np.empty(b, np.bool_)
+    _advance_rows(states, np.ascontiguousarray(commands), accel, np.ascontiguousarray(disturbances),
+                  1.0 / frames.SIM_HZ, n_sub, flat, fparams, np.stack([ep.centroid for ep in episodes]),
+                  np.array([ep.exclusion_radius for ep in episodes]), first._camera_params(),
+                  np.array([ep.collision_radius for ep in episodes]), np.array([ep.los_resolution for ep in episodes]),
+                  np.array([ep.los_clearance for ep in episodes]), applied, out, collision, distance, in_view)
+    return [ep._record(out[i], applied[i], bool(collision[i]), float(distance[i]), bool(in_view[i]))
+            for i, ep in enumerate(episodes)]

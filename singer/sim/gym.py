@@ -56,7 +56,7 @@ from singer.sim import frames
 from singer.sim.camera import Camera
 from singer.sim.collision import DistanceField
 from singer.sim.dynamics import QuadParams
-from singer.sim.episode import Episode
+from singer.sim.episode import Episode, step_batch
 from singer.sim.scene import Scene
 
 ENV_ID = "singer/Nav-v0"
@@ -264,13 +264,15 @@ class NavBatch:
         rewards = np.zeros(rows.size, np.float64)
         terminated = np.zeros(rows.size, bool)
         truncated = np.zeros(rows.size, bool)
-        for k, i in enumerate(rows):
+        for i in rows:
             episode = self.episodes[i]
             if episode is None:
                 raise RuntimeError("call reset() before step()")
             if episode.done:
                 raise RuntimeError(f"sub-env {i} is done ({episode.outcome}); reset it before stepping")
-            info = episode.step(actions[k])
+        # One compiled call steps every row (dynamics, collision, line of sight).
+        infos = step_batch([self.episodes[i] for i in rows], actions)
+        for k, (i, info) in enumerate(zip(rows, infos)):
             reward = STEP_REWARD + IN_VIEW_REWARD * float(info.target_in_view)
             if info.done:
                 if info.outcome == "success":

@@ -177,3 +177,57 @@ def test_renders_frames_once_per_step(world):
     assert centre.mean() > 0.5
     ep.step(HOVER)
     assert ep.observe().frame is not first.frame
+
+
+def _fleet(world, seeds_and_starts):
+    return [make(world, start, max_steps=max_steps, rng=np.random.default_rng(seed), sensor_noise_std=0.02,
+                 model_noise_std=0.3, params=QuadParams(mass_factor=1.0 + 0.05 * seed))
+            for seed, start, max_steps in seeds_and_starts]
+
+
+def _command(k, t):
+    """A different, time-varying command per drone (some saturate)."""
+    return HOVER + np.array([0.02 * np.sin(t + k), 0.3 * np.cos(0.5 * t + k), 0.2 * np.sin(0.3 * t), 6.0 * (k == 2)])
+
+
+def test_step_batch_equals_episodes_stepped_alone(world):
+    from singer.sim.episode import step_batch
+
+    specs = [(0, facing([1.0, 3.0, 1.5], CENTROID), 30),   # flies behind the panel region
+             (1, facing([4.5, 1.0, 1.2], CENTROID), 12),   # ends early: the batch shrinks
+             (2, facing([5.0, 4.5, 1.5], CENTROID), 30),   # its yaw rate saturates
+             (3, facing([2.95, 3.0, 1.5], CENTROID), 30)]  # starts inside the panel's band: collision
+    alone = _fleet(world, specs)
+    for k, ep in enumerate(alone):
+        while not ep.done:
+            ep.step(_command(k, ep.t))
+    batch = _fleet(world, specs)
+    assert batch[3].done and batch[3].outcome == "collision"
+    while True:
+        rows = [k for k, ep in enumerate(batch) if not ep.done]
+        if not rows:
+            break
+        infos = step_batch([batch[k] for k in rows], np.stack([_command(k, batch[k].t) for k in rows]))
+        assert [info.step for info in infos] == [batch[k].step_count for k in rows]
+    for k, (a, b) in enumerate(zip(alone, batch)):
+        la, lb = a.log(), b.log()
+        for name in ("states", "observed_states", "commands", "distances", "in_view", "collisions"):
+            assert np.array_equal(getattr(la, name), getattr(lb, name)), (k, name)
+        assert a.outcome == b.outcome and a.step_count == b.step_count
+    assert max(abs(c[3]) for c in batch[2].log().commands) == frames.RATE_BOUND  # saturated as applied
+    assert any(ep.log().in_view.any() for ep in batch) and not all(ep.log().in_view.all() for ep in batch)
+
+
+def test_step_batch_rejects_bad_input(world):
+    from singer.sim.episode import step_batch
+
+    eps = [make(world, facing([1.0, 3.0, 1.5], CENTROID)) for _ in range(2)]
+    assert step_batch([], np.zeros((0, 4))) == []
+    with pytest.raises(ValueError, match=r"commands \(2, 4\)"):
+        step_batch(eps, np.zeros((3, 4)))
+    with pytest.raises(ValueError, match="non-finite"):
+        step_batch(eps, np.array([HOVER, [np.nan, 0, 0, 0]]))
+    done = make(world, facing([2.95, 3.0, 1.5], CENTROID))
+    with pytest.raises(RuntimeError, match="episode is over"):
+        step_batch([eps[0], done], np.stack([HOVER, HOVER]))
+    assert eps[0].step_count == 0  # nothing moved when the batch was refused
