@@ -47,7 +47,7 @@ def run(ctx):
     curves += command_curves
     variant = ctx.variant or ""
     save_policy(model, ctx.output("weights"), ctx.output("config"),
-                {"stage": "bc", "variant": variant, "train_branches": len(train_ids), "val_branches": len(val_ids)})
+                {"stage": "bc", "variant": variant, "precision": precision, "train_branches": len(train_ids), "val_branches": len(val_ids)})
     write_table(ctx.output("curves"), {
         "variant": [variant] * len(curves), "phase": [r["phase"] for r in curves],
         "epoch": [int(r["epoch"]) for r in curves], "train_loss": [float(r["train_loss"]) for r in curves],

@@ -87,10 +87,11 @@ def run(ctx):
             train, val = training_streams(samples, heatmaps, image_kind=model.config.image_kind, image_size=image_size,
                                  batch_size=64, seed=ctx.seed + r, train_ids=train_ids, val_ids=val_ids,
                                  images_once=True)
+            precision = resolve_precision(str(cfg.precision))
             _, curves = retrain_command_head(model, train, val, epochs=int(cfg.epochs), lr=float(cfg.lr), seed=ctx.seed + r,
-                                             precision=resolve_precision(str(cfg.precision)))
+                                             precision=precision)
             save_policy(model, out / "policy.safetensors", out / "policy.json",
-                        {"stage": "dagger", "variant": ctx.variant or "", "round": r})
+                        {"stage": "dagger", "variant": ctx.variant or "", "round": r, "precision": precision})
             success, collision = validate({"weights": str(out / "policy.safetensors"), "config": str(out / "policy.json")}, r)
             (out / "round.json").write_text(json.dumps({
                 "round": r, "samples": prev["samples"] + added, "val_success": success, "val_collision": collision,

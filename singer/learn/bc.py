@@ -8,10 +8,10 @@ Determinism: training seeds torch's global RNG from `seed` (dropout masks) and r
 repeatable for a given seed *and thread count*: fixing `torch.set_num_threads` is the
 caller's job, because float reductions split differently over threads.
 
-Precision: `precision="bf16"` trains under bf16 autocast with the vision encoder and images
-in channels_last, where oneDNN runs SqueezeNet's convolutions on AMX / AVX-512 BF16 (about
-1.4x the fp32 samples/s on the 2-core machine, see `python -m bench policy`); weights, Adam
-state and losses stay fp32. `"auto"` picks bf16 where the CPU (or GPU) supports it, else fp32.
+Layout and precision: the vision encoder and the images train in channels_last (oneDNN's fast
+layout, about 1.2x in fp32). `precision="bf16"` adds bf16 autocast, where oneDNN runs
+SqueezeNet's convolutions on AMX / AVX-512 BF16 (1.3-1.5x the fp32 samples/s on the 2-core
+machine, see `python -m bench policy`); weights, Adam state and losses stay fp32. `"auto"` picks bf16 where the CPU (or GPU) supports it, else fp32.
 Both are deterministic run to run for a seed and thread count.
 """
 
@@ -60,18 +60,34 @@ def deterministic(seed: int):
 PRECISIONS = ("auto", "fp32", "bf16")
 
 
+def _cpu_has_bf16_instructions() -> bool:
+    """AVX-512 BF16 or AMX-BF16 in /proc/cpuinfo (Linux x86). oneDNN's own check also says yes
+    on plain AVX-512, where bf16 is emulated and slower than fp32, so "auto" asks this too.
+    Where /proc/cpuinfo does not exist (macOS, Windows) it trusts oneDNN."""
+    try:
+        with open("/proc/cpuinfo", encoding="ascii", errors="replace") as f:
+            for line in f:
+                if line.startswith("flags"):
+                    flags = set(line.split(":", 1)[1].split())
+                    return bool(flags & {"avx512_bf16", "amx_bf16"})
+    except OSError:
+        return True
+    return True  # no flags line (not x86): trust oneDNN
+
+
 def bf16_supported(device: str | torch.device = "cpu") -> bool:
-    """Whether bf16 autocast runs natively on `device` (CPU: oneDNN's bf16 path, which needs
-    AVX-512 BF16 / AMX or at least AVX-512; CUDA: the GPU's bf16 support)."""
+    """Whether bf16 autocast runs natively on `device` (CPU: oneDNN's bf16 path with AVX-512
+    BF16 or AMX instructions; CUDA: the GPU's bf16 support)."""
     device = torch.device(device)
     if device.type == "cuda":
         return bool(torch.cuda.is_available() and torch.cuda.is_bf16_supported())
     if device.type != "cpu":
         return False
     try:
-        return bool(torch.ops.mkldnn._is_mkldnn_bf16_supported())
+        onednn = bool(torch.ops.mkldnn._is_mkldnn_bf16_supported())
     except (AttributeError, RuntimeError):  # a torch built without oneDNN
         return False
+    return onednn and _cpu_has_bf16_instructions()
 
 
 def resolve_precision(precision: str, device: str | torch.device = "cpu") -> str:
@@ -93,15 +109,15 @@ def _autocast(precision: str, device: torch.device):
     return contextlib.nullcontext()
 
 
-def _set_memory_format(model: SVNet, precision: str) -> None:
-    """channels_last for the vision encoder under bf16 (oneDNN's fast layout), else the default."""
-    fmt = torch.channels_last if precision == "bf16" else torch.contiguous_format
-    model.vision.encoder.to(memory_format=fmt)
+def _set_memory_format(model: SVNet, training: bool) -> None:
+    """channels_last for the vision encoder while it trains (oneDNN's fast layout: about 1.2x
+    in fp32 and what bf16 needs), the default layout after."""
+    model.vision.encoder.to(memory_format=torch.channels_last if training else torch.contiguous_format)
 
 
 def _to(batch: dict[str, torch.Tensor], device: torch.device, precision: str = "fp32") -> dict[str, torch.Tensor]:
     out = {k: v.to(device, non_blocking=True) for k, v in batch.items()}
-    if precision == "bf16" and "image" in out:
+    if "image" in out:
         out["image"] = out["image"].contiguous(memory_format=torch.channels_last)
     return out
 
@@ -322,13 +338,13 @@ def train_command(
         out = _command_output(model, batch, cache)
         return nn.functional.mse_loss(out, batch["target"]), batch["target"].shape[0]
 
-    _set_memory_format(model, precision)
+    _set_memory_format(model, True)
     try:
         best_state, curves = _fit_best_epoch(
             model, params, train_stream_factory, val_stream_factory, training_loss,
             lambda stream: evaluate_command_loss(model, stream, cache, precision),
             epochs=epochs, lr=lr, progress=progress, seed=seed, phase=phase, device=device, precision=precision)
     finally:
-        _set_memory_format(model, "fp32")
+        _set_memory_format(model, False)
     model.eval()
     return best_state, curves

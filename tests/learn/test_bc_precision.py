@@ -158,7 +158,7 @@ def test_trained_model_is_contiguous_and_saveable(precision, streams, tmp_path):
         layouts.append(conv.is_contiguous(memory_format=torch.channels_last) and not conv.is_contiguous())
 
     best, _ = train_command(model, train, val, epochs=1, lr=1e-3, seed=0, precision=precision, progress=progress)
-    assert layouts == [resolve_precision(precision) == "bf16"]
+    assert layouts == [True]  # channels_last while training, whatever the precision
     assert all(v.is_contiguous() for v in best.values())
     assert all(v.is_contiguous() for v in model.state_dict().values())
     assert all(p.is_contiguous() for p in model.parameters())
