@@ -14,7 +14,7 @@ from dataclasses import dataclass, field
 from typing import Literal
 
 HeatmapBackend = Literal["similarity", "learned", "clipseg"]  # singer.perception.backend.BACKENDS
-Precision = Literal["auto", "fp32", "bf16"]  # singer.learn.bc.PRECISIONS
+Precision = Literal["auto", "fp32", "bf16"]  # singer.precision.PRECISIONS
 
 
 def _ge(bound):
@@ -232,6 +232,7 @@ class PerceptionTrain:
     batch_size: int = _ge(1)
     lr: float = _gt(0.0)
     val_fraction: float = _split_fraction()
+    precision: Precision = field()
 
 
 @dataclass

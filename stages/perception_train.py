@@ -45,6 +45,7 @@ def run(ctx):
     from singer.perception.segmenter import save_segmenter, train_segmenter
     from singer.perception.similarity import label_relevance, similarity_heatmap
     from singer.perception.text import get_text_encoder, save_embeddings
+    from singer.precision import resolve_precision
 
     cfg = ctx.cfg.perception.train
     width, height = int(ctx.cfg.camera.width), int(ctx.cfg.camera.height)
@@ -77,11 +78,12 @@ def run(ctx):
         own = frame.label_weights[..., scene.targets[qi].label_id].sum()
         other = frame.label_weights[..., distractors[qi]].sum() if distractors[qi] else 0.0
         distractor_only[i] = own < 1.0 and other >= min_pixels
+    precision = resolve_precision(str(cfg.precision))
     model, metrics = train_segmenter(rgb, query_ids, targets, query_embeds, epochs=int(cfg.epochs),
                                      batch_size=int(cfg.batch_size), lr=float(cfg.lr), seed=ctx.seed,
                                      val_fraction=float(cfg.val_fraction), distractor_mask=distractor_only,
-                                     num_threads=1, progress=_epoch_logger(ctx))
-    metrics = {**metrics, "frames": n, "distractor_only_frames": int(distractor_only.sum()), "queries": queries,
+                                     num_threads=2, progress=_epoch_logger(ctx), precision=precision)
+    metrics = {**metrics, "precision": precision, "frames": n, "distractor_only_frames": int(distractor_only.sum()), "queries": queries,
                "distractor_labels": {q: [scene.label_names[d] for d in ds] for q, ds in zip(queries, distractors)}}
     save_segmenter(model, ctx.output("weights"), ctx.output("config"))
     texts = list(scene.label_names) + [q for q in queries if q not in scene.label_names]

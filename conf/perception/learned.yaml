@@ -9,3 +9,4 @@ train:
   batch_size: 32
   lr: 2.0e-3
   val_fraction: 0.15
+  precision: auto     # as bc.precision: bf16 autocast where the CPU has AVX-512 BF16 / AMX, else fp32

@@ -21,6 +21,7 @@ import json
 import math
 import os
 import time
+import contextlib
 from contextlib import contextmanager
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
@@ -309,6 +310,7 @@ def train_segmenter(
     hflip: bool = True,
     num_threads: int | None = None,
     progress: Callable[[dict], None] | None = None,
+    precision: str = "fp32",
 ):
     """Train a `TextSegmenter` on frames with heatmap targets; returns (model, metrics).
 
@@ -321,8 +323,12 @@ def train_segmenter(
     when `hflip`. Deterministic for a seed and thread count: weights from torch's RNG seeded
     with `seed` (the caller's RNG state is restored), batch order and flips from numpy.
     `progress`, when given, is called after every epoch with a dict: epoch, epochs,
-    train_loss, val_loss, seconds.
+    train_loss, val_loss, seconds. The model trains in channels_last (the frames' layout,
+    about 1.3x in fp32 on this CPU); `precision="bf16"` adds bf16 autocast on the forward
+    (about 1.25x more where the CPU has AVX-512 BF16 / AMX; weights and loss stay fp32).
     """
+    if precision not in ("fp32", "bf16"):
+        raise PerceptionConfigError(f"precision must be 'fp32' or 'bf16' (resolved), got {precision!r}")
     torch = _torch()
     rgb = _check_frames(rgb)
     n = rgb.shape[0]
@@ -351,7 +357,8 @@ def train_segmenter(
 
     with _torch_threads(num_threads), torch.random.fork_rng(devices=[]):
         torch.manual_seed(seed)
-        model = build_segmenter(config)
+        model = build_segmenter(config).to(memory_format=torch.channels_last)
+        autocast = (lambda: torch.autocast("cpu", dtype=torch.bfloat16)) if precision == "bf16" else contextlib.nullcontext
         steps_per_epoch = math.ceil(len(train_idx) / batch_size)
         total_steps = epochs * steps_per_epoch
         optimizer = torch.optim.AdamW(model.parameters(), lr=lr, weight_decay=weight_decay)
@@ -377,7 +384,9 @@ def train_segmenter(
                 x = _to_tensor_rgb(frames)
                 y = torch.from_numpy(np.ascontiguousarray(target))
                 q = embeds_t[torch.from_numpy(query_ids[batch])]
-                loss = _loss(torch, model(x, q), y, dice_weight)
+                with autocast():
+                    logits = model(x, q)
+                loss = _loss(torch, logits.float(), y, dice_weight)
                 optimizer.zero_grad(set_to_none=True)
                 loss.backward()
                 optimizer.step()

@@ -8,6 +8,7 @@ import pytest
 import torch
 
 import singer.learn.bc as bc
+import singer.precision as precision_module
 from singer.learn.bc import PRECISIONS, bf16_supported, evaluate_command_loss, resolve_precision, train_command
 from singer.policy.io import load_policy, save_policy
 from singer.policy.svnet import SVNet, SVNetConfig
@@ -69,20 +70,20 @@ def _model(seed: int = 0) -> SVNet:
 
 def test_fp32_always_resolves_to_fp32(monkeypatch):
     assert resolve_precision("fp32") == "fp32"
-    monkeypatch.setattr(bc, "bf16_supported", lambda device="cpu": False)
+    monkeypatch.setattr(precision_module, "bf16_supported", lambda device="cpu": False)
     assert resolve_precision("fp32") == "fp32"
 
 
 def test_auto_is_bf16_exactly_where_supported(monkeypatch):
     assert resolve_precision("auto") == ("bf16" if bf16_supported() else "fp32")
-    monkeypatch.setattr(bc, "bf16_supported", lambda device="cpu": True)
+    monkeypatch.setattr(precision_module, "bf16_supported", lambda device="cpu": True)
     assert resolve_precision("auto") == "bf16"
-    monkeypatch.setattr(bc, "bf16_supported", lambda device="cpu": False)
+    monkeypatch.setattr(precision_module, "bf16_supported", lambda device="cpu": False)
     assert resolve_precision("auto") == "fp32"
 
 
 def test_bf16_where_unsupported_raises(monkeypatch, streams):
-    monkeypatch.setattr(bc, "bf16_supported", lambda device="cpu": False)
+    monkeypatch.setattr(precision_module, "bf16_supported", lambda device="cpu": False)
     with pytest.raises(ValueError, match="bf16"):
         resolve_precision("bf16")
     train, val = streams

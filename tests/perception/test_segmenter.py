@@ -134,3 +134,25 @@ def test_bad_inputs(tmp_path):
     (tmp_path / "b.json").write_text(json.dumps(SegmenterConfig().to_json_dict()))
     with pytest.raises(PerceptionConfigError, match="do not match"):
         load_segmenter(tmp_path / "b.safetensors", tmp_path / "b.json")
+
+
+@pytest.mark.skipif(not __import__("singer.precision", fromlist=["x"]).bf16_supported(), reason="no bf16 on this CPU")
+def test_bf16_training_is_deterministic_learns_and_saves_contiguous(tmp_path):
+    rgb, qids, targets, embeds, _ = coloured_squares(64, height=18, width=32, seed=6)
+    small = SegmenterConfig(widths=(8, 16, 16), film_hidden=16)
+    runs = [train_segmenter(rgb, qids, targets, embeds, epochs=3, batch_size=16, lr=3e-3, seed=2, config=small,
+                            num_threads=1, precision=precision) for precision in ("bf16", "bf16", "fp32")]
+    (a, ma), (b, mb), (f, mf) = runs
+    assert all(torch.equal(x, y) for x, y in zip(a.state_dict().values(), b.state_dict().values()))
+    assert not torch.equal(a.head.weight, f.head.weight)  # autocast really changed the arithmetic
+    assert ma["train_loss"][-1] < ma["train_loss"][0]
+    assert ma["val_loss"][-1] == pytest.approx(mf["val_loss"][-1], rel=0.25)  # same quality as fp32
+    save_segmenter(a, tmp_path / "seg.safetensors", tmp_path / "seg.json")
+    loaded = load_segmenter(tmp_path / "seg.safetensors", tmp_path / "seg.json")
+    assert np.array_equal(segment(loaded, rgb[:4], embeds[qids[:4]]), segment(a, rgb[:4], embeds[qids[:4]]))
+
+
+def test_precision_must_be_resolved():
+    rgb, qids, targets, embeds, _ = coloured_squares(8, height=18, width=32, seed=6)
+    with pytest.raises(PerceptionConfigError, match="precision"):
+        train_segmenter(rgb, qids, targets, embeds, epochs=1, precision="auto")
