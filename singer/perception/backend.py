@@ -145,6 +145,10 @@ class ClipSegHeatmapBackend(HeatmapBackend):
     def heatmaps(self, rgb, label_weights, query):
         return self.clipseg.heatmaps(_check_rgb(rgb), _check_query(query))
 
+    def heatmaps_rows(self, rgb, label_weights, queries):
+        # One forward per `batch_size` frames, each frame with its own query's embedding.
+        return self.clipseg.heatmaps_rows(_check_rgb(rgb), [_check_query(q) for q in queries])
+
 
 def _resolve_segmenter(segmenter):
     if segmenter is None:

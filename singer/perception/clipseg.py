@@ -101,19 +101,30 @@ class ClipSegBackend:
 
     def heatmaps(self, rgb: np.ndarray, query: str) -> np.ndarray:
         """Per-frame sigmoid heatmaps (B, H, W) float32 in [0, 1] for frames (B, H, W, 3) uint8."""
+        if not isinstance(query, str) or not query.strip():
+            raise PerceptionConfigError(f"CLIPSeg needs a non-empty text query, got {query!r}")
+        return self.heatmaps_rows(rgb, [query] * int(np.shape(rgb)[0] if np.ndim(rgb) == 4 else 0))
+
+    def heatmaps_rows(self, rgb: np.ndarray, queries) -> np.ndarray:
+        """As `heatmaps`, one query per frame: each chunk of `batch_size` frames is one
+        forward, every frame conditioned on its own query's embedding."""
         import cv2
 
         rgb = np.asarray(rgb)
         if rgb.ndim != 4 or rgb.shape[-1] != 3 or rgb.dtype != np.uint8:
             raise PerceptionConfigError(f"CLIPSeg frames must be uint8 (B, H, W, 3), got {rgb.dtype} {rgb.shape}")
-        if not isinstance(query, str) or not query.strip():
-            raise PerceptionConfigError(f"CLIPSeg needs a non-empty text query, got {query!r}")
+        queries = list(queries)
+        if len(queries) != rgb.shape[0]:
+            raise PerceptionConfigError(f"CLIPSeg needs one query per frame, got {len(queries)} for {rgb.shape[0]}")
+        for query in queries:
+            if not isinstance(query, str) or not query.strip():
+                raise PerceptionConfigError(f"CLIPSeg needs a non-empty text query, got {query!r}")
         batch, height, width = rgb.shape[:3]
         out = np.empty((batch, height, width), dtype=np.float32)
         if batch == 0:
             return out
-        condition = self._query_embedding(query)
         torch = self._torch
+        conditions = torch.cat([self._query_embedding(q) for q in queries], dim=0)
         for start in range(0, batch, self.batch_size):
             stop = min(start + self.batch_size, batch)
             images = [rgb[i] for i in range(start, stop)]
@@ -121,7 +132,7 @@ class ClipSegBackend:
             with torch.no_grad():
                 logits = self.model(
                     pixel_values=pixels.to(self.device),
-                    conditional_embeddings=condition.expand(stop - start, -1),
+                    conditional_embeddings=conditions[start:stop],
                 ).logits
             # The model squeezes a batch of one to (h, w); restore the batch axis.
             logits = logits.reshape(stop - start, logits.shape[-2], logits.shape[-1])

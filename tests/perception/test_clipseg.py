@@ -55,3 +55,22 @@ def test_bad_frames(tiny_dir):
         backend.heatmaps(np.zeros((1, 8, 8, 3), np.float32), "x")
     with pytest.raises(PerceptionConfigError, match="query"):
         backend.heatmaps(np.zeros((1, 8, 8, 3), np.uint8), "")
+
+
+def test_rows_with_their_own_queries_in_one_forward(tiny_dir):
+    from singer.perception.backend import ClipSegHeatmapBackend
+
+    backend = ClipSegBackend(tiny_dir, batch_size=4)
+    rgb = np.random.default_rng(2).integers(0, 255, (4, 36, 64, 3), dtype=np.uint8)
+    queries = ["green clock", "wall", "green clock", "boxes"]
+    rows = backend.heatmaps_rows(rgb, queries)
+    assert rows.shape == (4, 36, 64)
+    for i, q in enumerate(queries):  # each row is its own query's map (to batch rounding)
+        np.testing.assert_allclose(rows[i], backend.heatmaps(rgb[i:i + 1], q)[0], atol=1e-5)
+    assert np.abs(rows[1] - backend.heatmaps(rgb[1:2], "green clock")[0]).max() > 1e-3
+    wrapped = ClipSegHeatmapBackend(tiny_dir, batch_size=4)
+    assert wrapped.heatmaps_rows(rgb, None, queries).tobytes() == rows.tobytes()
+    with pytest.raises(PerceptionConfigError, match="one query per frame"):
+        backend.heatmaps_rows(rgb, queries[:3])
+    with pytest.raises(PerceptionConfigError, match="non-empty"):
+        backend.heatmaps_rows(rgb, ["a", "b", "", "c"])
