@@ -5,6 +5,11 @@ out from perturbed training-branch starts, label every visited state with the MP
 render and compute heatmaps through the same perception code path, aggregate with all
 earlier data, retrain the command head (vision and history frozen), and measure success and
 collision on fixed held-out validation rollouts. The output is the best round (rollback).
+
+The vision encoder is frozen in every round, so a sample's vision features are computed once:
+the BC data's in a sub-step of their own, each round's new samples in that round's sub-step
+(fixed batches over the sample's own table, so they are a pure function of weights and data),
+and every retrain preloads them instead of decoding and encoding all images again.
 """
 
 from __future__ import annotations
@@ -42,9 +47,9 @@ def write_round_data(out_dir, results: list[dict], jobs: list[dict], first_id: i
 def run(ctx):
     import torch
 
-    from singer.learn.bc import resolve_precision
-    from singer.learn.dagger import choose_best_round, retrain_command_head
-    from singer.learn.data import read_branch_ids, split_branches
+    from singer.learn.bc import FrozenVisionCache, resolve_precision, vision_features
+    from singer.learn.dagger import choose_best_round, read_vision_features, retrain_command_head, write_vision_features
+    from singer.learn.data import ParquetSampleStream, read_branch_ids, split_branches
     from singer.policy.io import load_policy, save_policy
 
     torch.set_num_threads(2)
@@ -61,8 +66,20 @@ def run(ctx):
         jobs = rollout_jobs(base, refs, int(cfg.val_rollouts), "dagger-val", ctx.seed, 0, label=False)
         return outcome_rates(fly(ctx, jobs, f"round {round_index} validation"))
 
+    precision = resolve_precision(str(cfg.precision))
+
+    def features_into(out_path, model, samples, heatmaps):
+        # Vision is frozen in every round (only the command head retrains), so each sample's
+        # features are computed once, in fixed batches over its own table, and stored.
+        stream = ParquetSampleStream(samples, heatmaps, image_kind=model.config.image_kind, image_size=image_size,
+                                     batch_size=64, shuffle=False)
+        write_vision_features(out_path, *vision_features(model, stream, precision))
+
     val0 = ctx.substep("validate-bc", {"round": 0},
                        lambda out: (out / "val.json").write_text(json.dumps(validate(policy, 0))))
+    base_features = ctx.substep("vision-features", {"round": 0}, lambda out: features_into(
+        out / "features.parquet", load_policy(policy["weights"], policy["config"]), base_samples, base_heatmaps))
+    feature_files = [base_features / "features.parquet"]
     success0, collision0 = json.loads((val0 / "val.json").read_text())
     import pyarrow.parquet as pq
 
@@ -73,7 +90,7 @@ def run(ctx):
     for r in range(1, int(cfg.rounds) + 1):
         prev = rounds[-1]
 
-        def compute(out, r=r, prev=prev, data_dirs=tuple(data_dirs)):
+        def compute(out, r=r, prev=prev, data_dirs=tuple(data_dirs), feature_files=tuple(feature_files)):
             base = job_base(ctx, perception, prev["weights"]["weights"], prev["weights"]["config"])
             jobs = rollout_jobs(base, refs, int(cfg.rollouts_per_round), "dagger", ctx.seed, r, label=True,
                                 beta=float(cfg.beta))
@@ -83,13 +100,17 @@ def run(ctx):
             samples = base_samples + [d / "samples.parquet" for d in data_dirs] + [out / "samples.parquet"]
             heatmaps = base_heatmaps + [d / "heatmaps.parquet" for d in data_dirs] + [out / "heatmaps.parquet"]
             model = load_policy(prev["weights"]["weights"], prev["weights"]["config"])
+            features_into(out / "features.parquet", model, [out / "samples.parquet"], [out / "heatmaps.parquet"])
+            model.freeze_vision()
+            cache = FrozenVisionCache(model)
+            for path in (*feature_files, out / "features.parquet"):
+                cache.preload(*read_vision_features(path))
             train_ids, val_ids = split_branches(read_branch_ids(base_samples), 0.15, ctx.seed)
             train, val = training_streams(samples, heatmaps, image_kind=model.config.image_kind, image_size=image_size,
                                  batch_size=64, seed=ctx.seed + r, train_ids=train_ids, val_ids=val_ids,
-                                 images_once=True)
-            precision = resolve_precision(str(cfg.precision))
+                                 load_images=False)
             _, curves = retrain_command_head(model, train, val, epochs=int(cfg.epochs), lr=float(cfg.lr), seed=ctx.seed + r,
-                                             precision=precision)
+                                             precision=precision, vision_cache=cache)
             save_policy(model, out / "policy.safetensors", out / "policy.json",
                         {"stage": "dagger", "variant": ctx.variant or "", "round": r, "precision": precision})
             success, collision = validate({"weights": str(out / "policy.safetensors"), "config": str(out / "policy.json")}, r)
@@ -104,6 +125,7 @@ def run(ctx):
         row["weights"] = {"weights": str(step_dir / "policy.safetensors"), "config": str(step_dir / "policy.json")}
         rounds.append(row)
         data_dirs.append(step_dir)
+        feature_files.append(step_dir / "features.parquet")
         ctx.log.info("round %d: %d samples, validation success %.2f collision %.2f", r, row["samples"],
                      row["val_success"], row["val_collision"])
 

@@ -23,6 +23,7 @@ import resource
 import sys
 from collections.abc import Callable, Iterable
 
+import numpy as np
 import torch
 from torch import nn
 
@@ -104,6 +105,15 @@ class FrozenVisionCache:
     def __len__(self) -> int:
         return len(self._features)
 
+    def preload(self, sample_ids, features) -> None:
+        """Take features computed earlier (`vision_features`) for these sample ids."""
+        features = torch.as_tensor(np.asarray(features, dtype=np.float32))
+        ids = np.asarray(sample_ids, dtype=np.int64).reshape(-1)
+        if features.ndim != 2 or features.shape[0] != ids.size:
+            raise ValueError(f"preload needs (N, F) features for N ids, got {tuple(features.shape)} for {ids.size}")
+        for i, sample_id in enumerate(ids.tolist()):
+            self._features[sample_id] = features[i]
+
     def features(self, batch: dict[str, torch.Tensor]) -> torch.Tensor:
         ids = batch["sample_id"].tolist()
         missing = [i for i, s in enumerate(ids) if s not in self._features]
@@ -116,6 +126,34 @@ class FrozenVisionCache:
             for j, i in enumerate(missing):
                 self._features[ids[i]] = feats[j].to(torch.float32, copy=True)  # one dtype whatever the autocast
         return torch.stack([self._features[s] for s in ids])
+
+
+def vision_features(model: SVNet, stream: Iterable[dict[str, torch.Tensor]], precision: str = "fp32"
+                    ) -> tuple[np.ndarray, np.ndarray]:
+    """(sample ids (N,), features (N, F) float32) of the vision part in eval mode, batch by
+    batch in the stream's order. For a frozen encoder: with a fixed stream (no shuffle, fixed
+    batch size) the features are a pure function of the weights and the data, so they can be
+    computed once, stored, and preloaded into a `FrozenVisionCache` by later trainings."""
+    precision = resolve_precision(precision, _device_of(model))
+    was_training = model.training
+    model.eval()
+    device = _device_of(model)
+    ids, feats = [], []
+    encoder = model.vision.encoder
+    encoder.to(memory_format=torch.channels_last)
+    try:
+        with torch.no_grad():
+            for batch in stream:
+                batch = _to(batch, device, precision)
+                with _autocast(precision, device):
+                    out = model.vision(batch["image"], batch["vision_state"])
+                ids.append(batch["sample_id"].cpu().numpy())
+                feats.append(out.float().cpu().numpy())
+    finally:
+        model.train(was_training)
+    if not ids:
+        return np.zeros(0, np.int64), np.zeros((0, model.config.vision_hidden[-1]), np.float32)
+    return np.concatenate(ids).astype(np.int64), np.concatenate(feats).astype(np.float32)
 
 
 def _command_output(model: SVNet, batch: dict[str, torch.Tensor], cache: FrozenVisionCache | None = None) -> torch.Tensor:
@@ -264,6 +302,7 @@ def train_command(
     cache_frozen_vision: bool = True,
     device: str | torch.device = "cpu",
     precision: str = "fp32",
+    vision_cache: FrozenVisionCache | None = None,
 ) -> tuple[dict[str, torch.Tensor], list[dict]]:
     """MSE to the expert command with Adam over the vision and command parts (the history net
     is never updated here: it is frozen first). With freeze_vision the vision encoder is
@@ -285,6 +324,14 @@ def train_command(
     if freeze_vision:
         model.freeze_vision()
     cache = FrozenVisionCache(model) if cache_frozen_vision and model.is_frozen("vision") else None
+    if vision_cache is not None:
+        if not model.is_frozen("vision"):
+            raise ValueError("vision_cache needs the vision part frozen (freeze_vision=True)")
+        if vision_cache.model is not model:
+            raise ValueError("vision_cache was built for another model")
+        cache = vision_cache
+    # Only the command MLP trains on cached features: bf16 autocast there is overhead, not speed.
+    head_precision = "fp32" if cache is not None else precision
     params = [p for name, p in model.named_parameters() if p.requires_grad and not name.startswith("history.")]
     if not params:
         raise ValueError("nothing to train: every part of the model is frozen")
@@ -297,8 +344,8 @@ def train_command(
     try:
         best_state, curves = _fit_best_epoch(
             model, params, train_stream_factory, val_stream_factory, training_loss,
-            lambda stream: evaluate_command_loss(model, stream, cache, precision),
-            epochs=epochs, lr=lr, progress=progress, seed=seed, phase=phase, device=device, precision=precision)
+            lambda stream: evaluate_command_loss(model, stream, cache, head_precision),
+            epochs=epochs, lr=lr, progress=progress, seed=seed, phase=phase, device=device, precision=head_precision)
     finally:
         _set_memory_format(model, False)
     model.eval()

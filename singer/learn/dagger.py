@@ -91,6 +91,7 @@ def retrain_command_head(
     cache_frozen_vision: bool = True,
     device: str | torch.device = "cpu",
     precision: str = "fp32",
+    vision_cache=None,
 ) -> tuple[dict[str, torch.Tensor], list[dict]]:
     """One DAgger round's retrain on the aggregated data: vision encoder and history net
     frozen, only the command head learns (paper: 10 epochs, lr 2e-5). Curve rows carry
@@ -99,4 +100,27 @@ def retrain_command_head(
     load_images=(epoch == 1) to skip decoding images afterwards."""
     return train_command(model, train_stream_factory, val_stream_factory, epochs=epochs, lr=lr,
                          freeze_vision=True, progress=progress, seed=seed, phase="dagger",
-                         cache_frozen_vision=cache_frozen_vision, device=device, precision=precision)
+                         cache_frozen_vision=cache_frozen_vision, device=device, precision=precision,
+                         vision_cache=vision_cache)
+
+
+def write_vision_features(path, sample_ids: np.ndarray, features: np.ndarray) -> None:
+    """Frozen-encoder features as Parquet: sample_id (int64), features (fixed list of float32)."""
+    import pyarrow as pa
+    import pyarrow.parquet as pq
+
+    features = np.ascontiguousarray(features, dtype=np.float32)
+    width = features.shape[1] if features.ndim == 2 else 0
+    column = pa.FixedSizeListArray.from_arrays(pa.array(features.reshape(-1), pa.float32()), width)
+    pq.write_table(pa.table({"sample_id": pa.array(np.asarray(sample_ids, np.int64)), "features": column}), str(path))
+
+
+def read_vision_features(path) -> tuple[np.ndarray, np.ndarray]:
+    """(sample ids (N,), features (N, F) float32) written by `write_vision_features`."""
+    import pyarrow.parquet as pq
+
+    table = pq.read_table(str(path))
+    column = table.column("features").combine_chunks()
+    width = column.type.list_size
+    flat = column.flatten().to_numpy(zero_copy_only=False).astype(np.float32)
+    return table.column("sample_id").to_numpy().astype(np.int64), flat.reshape(-1, width)

@@ -62,3 +62,44 @@ def test_retrain_freezes_vision_and_history_byte_identical(tmp_path):
     with_cache = evaluate_command_loss(model, factory(val, False)(1), cache)
     assert len(cache) == 12 * len(val)
     assert with_cache == pytest.approx(evaluate_command_loss(model, factory(val, False)(1)), rel=1e-6)
+
+
+def test_stored_vision_features_serve_a_retrain_without_images(tmp_path):
+    from singer.learn.bc import vision_features
+    from singer.learn.dagger import read_vision_features, write_vision_features
+
+    sp, hp = write_synthetic_dataset(tmp_path, n_branches=6, steps_per_branch=12, image_size=SIZE, row_group_size=32)
+    train, val = split_branches(read_branch_ids([sp]), 0.34, seed=0)
+    torch.manual_seed(0)
+    model = SVNet(SVNetConfig(image_size=SIZE))
+    fixed = lambda: ParquetSampleStream([sp], [hp], image_size=SIZE, batch_size=16)  # noqa: E731
+    ids, feats = vision_features(model, fixed())
+    assert ids.shape == (72,) and feats.shape == (72, model.config.vision_hidden[-1]) and feats.dtype == np.float32
+    again_ids, again = vision_features(model, fixed())
+    assert np.array_equal(ids, again_ids) and again.tobytes() == feats.tobytes()  # a pure function of weights + data
+    write_vision_features(tmp_path / "features.parquet", ids, feats)
+    back_ids, back = read_vision_features(tmp_path / "features.parquet")
+    assert np.array_equal(back_ids, ids) and back.tobytes() == feats.tobytes()
+
+    def factory(split, shuffle, images):
+        return lambda epoch: ParquetSampleStream([sp], [hp], image_size=SIZE, batch_size=16, shuffle=shuffle, seed=0,
+                                                 epoch=epoch, filter_branch_ids=split, load_images=images)
+    model.freeze_vision()
+    cache = FrozenVisionCache(model)
+    cache.preload(back_ids, back)
+    before = {k: v.clone() for k, v in model.state_dict().items()}
+    _, curves = retrain_command_head(model, factory(train, True, False), factory(val, False, False), epochs=3,
+                                     lr=1e-3, vision_cache=cache)
+    assert curves[-1]["val_loss"] < curves[0]["val_loss"] * 1.5 and all(np.isfinite(c["val_loss"]) for c in curves)
+    assert any(not torch.equal(before[k], v) for k, v in model.state_dict().items() if k.startswith("command."))
+    # A sample the stored features do not cover needs its image: a clear error, not a silent zero.
+    partial = FrozenVisionCache(model)
+    partial.preload(back_ids[:10], back[:10])
+    with pytest.raises(ValueError, match="images"):
+        retrain_command_head(model, factory(train, True, False), factory(val, False, False), epochs=1,
+                             vision_cache=partial)
+    other = SVNet(SVNetConfig(image_size=SIZE))
+    other.freeze_vision()
+    with pytest.raises(ValueError, match="another model"):
+        retrain_command_head(model, factory(train, True, False), factory(val, False, False), epochs=1,
+                             vision_cache=FrozenVisionCache(other))
