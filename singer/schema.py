@@ -69,6 +69,7 @@ class Rollout:
     # Drones flown in lockstep per ctx.map item. Batches are cut from the jobs sorted by
     # identity, so this value (not the worker count) decides which episodes share a batch.
     batch_size: int = _ge(1)
+    eval_batch_size: int = _ge(1)  # the same for the evaluate stage, which flies many more
 
 
 @dataclass

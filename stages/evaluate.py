@@ -82,7 +82,7 @@ def run(ctx):
         jobs = episode_jobs(base, refs, int(cfg.seen_per_object), launches, hard, ctx.seed, regimes, queries)
         jobs = [replace(job, keep_images=len(logged) + i < int(cfg.mcap_episodes) and name == "dagger@centroid")
                 for i, job in enumerate(jobs)]
-        results = fly(ctx, jobs, f"evaluate {name} ({backend})")
+        results = fly(ctx, jobs, f"evaluate {name} ({backend})", int(ctx.cfg.rollout.eval_batch_size))
         for i, (job, res) in enumerate(zip(jobs, results)):
             rows["policy"].append(name)
             rows["regime"].append(job.regime)

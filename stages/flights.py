@@ -19,10 +19,11 @@ def job_base(ctx, perception_kind: str, weights, config) -> dict:
             "sim": ctx.cfg.sim.to_dict(), "augment": ctx.cfg.augment.to_dict(), "mpc": ctx.cfg.expert.mpc.to_dict()}
 
 
-def fly(ctx, jobs: list, desc: str) -> list[dict]:
-    """Fly policy jobs in fixed batches of `rollout.batch_size` (membership a pure function of
-    the jobs' identities), one `ctx.map` item per batch; results in job order."""
+def fly(ctx, jobs: list, desc: str, batch_size: int | None = None) -> list[dict]:
+    """Fly policy jobs in fixed batches of `batch_size` (default `rollout.batch_size`;
+    membership a pure function of the jobs' identities), one `ctx.map` item per batch;
+    results in job order."""
     if not jobs:
         return []
-    groups, indices = group_jobs(jobs, int(ctx.cfg.rollout.batch_size))
+    groups, indices = group_jobs(jobs, int(batch_size if batch_size is not None else ctx.cfg.rollout.batch_size))
     return ungroup(ctx.map(fly_group, groups, desc=f"{desc} ({len(jobs)} in {len(groups)} batches)"), indices)

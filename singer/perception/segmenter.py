@@ -256,7 +256,9 @@ def segment(model, rgb: np.ndarray, query_embeds: np.ndarray, *, batch_size: int
     model.eval()
     # Frames arrive channels_last (an NHWC array permuted); weights in the same layout spare
     # oneDNN a reorder per call. In place and value-preserving; saving writes contiguous tensors.
-    model.to(memory_format=torch.channels_last)
+    first = next((m.weight for m in model.modules() if isinstance(m, torch.nn.Conv2d)), None)
+    if first is not None and not first.is_contiguous(memory_format=torch.channels_last):
+        model.to(memory_format=torch.channels_last)
     try:
         with torch.no_grad():
             for start in range(0, rgb.shape[0], batch_size):
