@@ -2,7 +2,7 @@
 # The default `make run`: the whole paper pipeline on a 2-core CPU in minutes.
 profile_name: small
 camera: {width: 64, height: 36}
-expert: {nbranches: 12, unseen_per_object: 4, rrt_iterations: 3000}
+expert: {nbranches: 12, unseen_per_object: 11, rrt_iterations: 3000}
 augment: {reps: 4}
 # At this scale the paper's lr (1e-4 for BC, 2e-5 for DAgger) barely moves SV-Net off the mean command in
 # the epochs a CPU affords; ten times both keeps the paper's BC:DAgger ratio.
@@ -10,5 +10,5 @@ bc: {epochs: 10, history_epochs: 4, lr: 1.0e-3}
 dagger: {rounds: 5, epochs: 10, rollouts_per_round: 16, val_rollouts: 12, lr: 2.0e-4}
 failures: {max_hard: 8}
 iql: {steps_full: 3000, steps_head: 1000}
-evaluate: {seen_per_object: 8, unseen_per_object: 4}
+evaluate: {seen_per_object: 50, unseen_per_object: 11}  # the paper's counts
 perception: {train: {frames: 1500, epochs: 30}}
