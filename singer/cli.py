@@ -7,6 +7,7 @@
     singer verify [--json]
     singer gc [--dry-run] [--keep N] [--json]
     singer export TARGET PATH [OVERRIDE ...]
+    singer study [NAME] [OVERRIDE ...] [--json]   (conf/study/NAME.yaml, default "default")
     singer render ...            (delegates to singer.sim.render_cli.main)
 
 `--project DIR` (default: the current directory) works before or after the verb. An argument
@@ -81,6 +82,24 @@ def cmd_run(args) -> int:
     if args.json:
         print(json.dumps(everything, indent=1))
     return code
+
+
+# ---- study -------------------------------------------------------------------------------
+def cmd_study(args) -> int:
+    from singer.pipeline.study import run_study
+
+    names, overrides = _split(args.items)
+    if len(names) > 1:
+        raise PipelineError(f"expected at most one study NAME, got {names}")
+    echo = (lambda line: None) if args.json else (lambda line: print(line, flush=True))
+    result = run_study(_project(args), names[0] if names else "default", overrides, echo=echo)
+    if args.json:
+        print(json.dumps({"study": result.name, "status": result.status, "key": result.key,
+                          "members": result.members, "outputs": result.outputs,
+                          "seconds": round(result.seconds, 3)}, indent=1))
+    if result.status == "failed":
+        return 2 if result.bad_input else 1
+    return 0
 
 
 # ---- status ------------------------------------------------------------------------------
@@ -293,6 +312,11 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("items", nargs="+", metavar="TARGET|OVERRIDE")
     p.add_argument("path", metavar="PATH")
     p.set_defaults(func=cmd_export)
+
+    p = sub.add_parser("study", parents=[common], help="run a study's members (cached), then its aggregate")
+    p.add_argument("items", nargs="*", metavar="NAME|OVERRIDE")
+    p.add_argument("--json", action="store_true", help="print {study, status, key, members, outputs, seconds}")
+    p.set_defaults(func=cmd_study)
 
     sub.add_parser("render", help="render views of a scene (singer.sim.render_cli)", add_help=False)
     return parser

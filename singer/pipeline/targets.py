@@ -89,6 +89,17 @@ def resolve(project_dir, text: str, overrides: list[str] | None = None) -> Targe
             return Target(text, store, stage=record_name(record), record=record)
         raise PipelineError(f"no object or run record with hash {text}")
 
+    if stage_part.startswith("study@"):
+        # A study's aggregate is not a stage of pipeline.yaml: its newest run is the ref.
+        ref = store.read_ref(stage_part)
+        record = store.read_record(ref["key"]) if ref and ref.get("key") else None
+        if record is None or not store.record_complete(record):
+            raise PipelineError(f"'{stage_part}' has no complete run in the store; run `singer study "
+                                f"{stage_part.split('@', 1)[1]}` first")
+        if out and out not in record.get("outputs", {}):
+            raise PipelineError(f"'{stage_part}' has no output '{out}' (outputs: {', '.join(record['outputs'])})")
+        return Target(text, store, stage=stage_part, out=out or None, record=record)
+
     project = None
     load_error = None
     try:
