@@ -4,7 +4,7 @@ BIN     := $(VENV)/bin
 SINGER  := $(BIN)/singer
 STAMP   := $(VENV)/.installed
 
-.PHONY: install run test bench status lineage report clean
+.PHONY: install run study test bench status lineage report clean
 
 install: $(STAMP)
 
@@ -19,6 +19,10 @@ $(STAMP): pyproject.toml
 
 run: install
 	$(SINGER) run
+
+# Seeds 0, 1, 2 of the default pipeline in one store, then paired statistics (conf/study/default.yaml).
+study: install
+	$(SINGER) study default
 
 test: install
 	$(BIN)/python -m pytest tests

@@ -1,0 +1,146 @@
+"""The study aggregate: every member's evaluation episodes, turned into per-seed rates, pooled
+and seed-stratified intervals, and paired tests between variants.
+
+Called by `singer study` (`singer.pipeline.study`) as `aggregate(ctx)`, with one
+`evaluate.episodes` table per member (a member is one seed, or any other override list). A
+start is identified within a member by (regime, branch, occurrence): the evaluate stage flies
+every variant on the same job list, so the k-th flight of branch b in a regime is the same
+start for every policy. Pairs never cross members.
+
+Outputs: report.md (tables and the sentences the tests allow), variants.json,
+comparisons.json, success_by_seed.png.
+"""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+
+from singer.report.stats import compare, format_p, summarize_seeds
+
+REGIMES = ("seen", "unseen", "hard")
+
+
+def load_outcomes(path, perception: str) -> dict:
+    """{(policy, regime): {start: success}} of one member's episodes table, for one perception."""
+    import pyarrow.parquet as pq
+
+    table = pq.read_table(str(path), columns=["policy", "regime", "perception", "branch_id", "success"]).to_pydict()
+    out: dict = {}
+    seen: dict = {}
+    for policy, regime, kind, branch, success in zip(table["policy"], table["regime"], table["perception"],
+                                                     table["branch_id"], table["success"]):
+        if kind != perception:
+            continue
+        count_key = (policy, regime, int(branch))
+        k = seen.get(count_key, 0)
+        seen[count_key] = k + 1
+        out.setdefault((policy, regime), {})[(regime, int(branch), k)] = bool(success)
+    return out
+
+
+def _pct(x: float) -> str:
+    return f"{100.0 * x:.1f}"
+
+
+def aggregate(ctx) -> None:
+    params = ctx.params
+    perception = str(params.get("perception", "learned"))
+    by_member = {m: load_outcomes(ctx.input(m, "evaluate.episodes"), perception) for m in ctx.members}
+    variants = sorted({v for outcomes in by_member.values() for v in outcomes},
+                      key=lambda v: (REGIMES.index(v[1]) if v[1] in REGIMES else 9, v[0]))
+    rows = []
+    for policy, regime in variants:
+        per_member = {m: list(by_member[m][(policy, regime)].values()) for m in ctx.members
+                      if by_member[m].get((policy, regime))}
+        if not per_member:
+            continue
+        s = summarize_seeds(per_member, seed=int(params.get("bootstrap_seed", 0)),
+                            resamples=int(params.get("bootstrap_resamples", 2000)))
+        rows.append({"policy": policy, "regime": regime, "per_member": {m: list(v) for m, v in s.per_seed.items()},
+                     "pooled": s.pooled, "pooled_ci": [s.pooled_low, s.pooled_high],
+                     "mean": s.mean, "mean_ci": [s.mean_low, s.mean_high]})
+    comparisons = []
+    for a, b, regime in params.get("comparisons", []):
+        oa = {m: by_member[m].get((a, regime), {}) for m in ctx.members}
+        ob = {m: by_member[m].get((b, regime), {}) for m in ctx.members}
+        if not any(oa.values()) or not any(ob.values()):
+            ctx.log.warning("comparison %s vs %s on %s: a variant has no flights; skipped", a, b, regime)
+            continue
+        verdict = compare(a, b, {m: v for m, v in oa.items() if v}, {m: v for m, v in ob.items() if v})
+        t = verdict.test
+        comparisons.append({"a": a, "b": b, "regime": regime, "pairs": t.pairs, "a_only": t.a_only,
+                            "b_only": t.b_only, "p_value": t.p_value, "difference": t.difference,
+                            "seeds_ahead": verdict.seeds_ahead, "seeds_behind": verdict.seeds_behind,
+                            "seeds": verdict.seeds, "significant": verdict.significant,
+                            "sentence": verdict.sentence()})
+    ctx.output("variants.json").write_text(json.dumps(rows, indent=1, sort_keys=True))
+    ctx.output("comparisons.json").write_text(json.dumps(comparisons, indent=1, sort_keys=True))
+    _figure(ctx.output("success_by_seed.png"), rows, ctx.members)
+    ctx.output("report.md").write_text(_markdown(ctx, rows, comparisons, perception))
+    ctx.summary.update(members=len(ctx.members), variants=len(rows), comparisons=len(comparisons),
+                       significant=sum(c["significant"] for c in comparisons))
+
+
+def _markdown(ctx, rows, comparisons, perception: str) -> str:
+    lines = [f"# Study `{ctx.name}`", ""]
+    lines.append(f"{len(ctx.members)} members, one store; heatmaps: {perception}. Each member is one run of the pipeline:")
+    lines.append("")
+    for m in ctx.members:
+        lines.append(f"- `{m}`: `{' '.join(ctx.overrides[m]) or '(defaults)'}`")
+    lines += ["", "## Success per variant", "",
+              "Per member: successes / flights. Pooled: all flights with a Wilson 95 % interval. Mean over members: "
+              "a bootstrap 95 % interval that resamples flights within each member.", ""]
+    header = ["policy", "regime", *ctx.members, "pooled % [95 % CI]", "mean over members % [95 % CI]"]
+    lines.append("| " + " | ".join(header) + " |")
+    lines.append("|" + "---|" * len(header))
+    for r in rows:
+        cells = [r["policy"], r["regime"]]
+        for m in ctx.members:
+            k = r["per_member"].get(m)
+            cells.append(f"{k[0]}/{k[1]}" if k else "-")
+        cells.append(f"{_pct(r['pooled'])} [{_pct(r['pooled_ci'][0])}, {_pct(r['pooled_ci'][1])}]")
+        cells.append(f"{_pct(r['mean'])} [{_pct(r['mean_ci'][0])}, {_pct(r['mean_ci'][1])}]")
+        lines.append("| " + " | ".join(cells) + " |")
+    lines += ["", "## Paired comparisons", "",
+              "Exact McNemar test on the starts both variants flew (pairs within a member). A-only / B-only are the "
+              "discordant pairs. A claim is made only when p < 0.05 and A leads in a majority of members.", "",
+              "| A | B | regime | pairs | A-only | B-only | paired difference (pts) | p | members ahead / behind |",
+              "|---|---|---|---|---|---|---|---|---|"]
+    for c in comparisons:
+        lines.append(f"| {c['a']} | {c['b']} | {c['regime']} | {c['pairs']} | {c['a_only']} | {c['b_only']} | "
+                     f"{100 * c['difference']:+.1f} | {format_p(c['p_value'])} | "
+                     f"{c['seeds_ahead']} / {c['seeds_behind']} of {c['seeds']} |")
+    lines += ["", "## What the tests allow us to say", ""]
+    lines += [f"- {c['sentence']}" for c in comparisons] or ["- (no comparisons configured)"]
+    lines += ["", "![success by member](success_by_seed.png)", ""]
+    return "\n".join(lines)
+
+
+def _figure(path, rows, members) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(max(6.0, 0.9 * len(rows) + 2.0), 3.6), dpi=110)
+    x = np.arange(len(rows))
+    for i, r in enumerate(rows):
+        low, high = r["pooled_ci"]
+        ax.bar(i, 100 * r["pooled"], color="#9ecae1", width=0.7)
+        ax.errorbar(i, 100 * r["pooled"], yerr=[[100 * (r["pooled"] - low)], [100 * (high - r["pooled"])]],
+                    color="#08519c", capsize=3, lw=1)
+        for j, m in enumerate(members):
+            k = r["per_member"].get(m)
+            if k and k[1]:
+                ax.plot(i - 0.2 + 0.4 * j / max(1, len(members) - 1), 100 * k[0] / k[1], "o", ms=3.5,
+                        color=plt.cm.tab10(j % 10), label=m if i == 0 else None)
+    ax.set_xticks(x, [f"{r['policy']}\n{r['regime']}" for r in rows], fontsize=7)
+    ax.set_ylabel("success %")
+    ax.set_ylim(0, 100)
+    ax.legend(fontsize=7, title="member", title_fontsize=7, loc="upper left")
+    ax.set_title("success per variant: pooled (bar, Wilson 95 %) and per member (dots)", fontsize=9)
+    fig.tight_layout()
+    fig.savefig(path)
+    plt.close(fig)

@@ -1,0 +1,96 @@
+"""The study aggregate on constructed episode tables (the shape the evaluate stage writes)."""
+
+import json
+import logging
+
+import pyarrow as pa
+import pyarrow.parquet as pq
+import pytest
+
+from singer.report.study import aggregate, load_outcomes
+
+
+def _episodes(path, flights):
+    """flights: [(policy, regime, branch_id, success)], in job order."""
+    cols = {"policy": [], "regime": [], "perception": [], "branch_id": [], "success": [], "outcome": []}
+    for policy, regime, branch, success in flights:
+        cols["policy"].append(policy)
+        cols["regime"].append(regime)
+        cols["perception"].append("learned")
+        cols["branch_id"].append(branch)
+        cols["success"].append(success)
+        cols["outcome"].append("success" if success else "collision")
+    # One oracle row that must be ignored.
+    for key, value in (("policy", "dagger"), ("regime", "seen"), ("perception", "similarity"), ("branch_id", 0),
+                       ("success", True), ("outcome", "success")):
+        cols[key].append(value)
+    pq.write_table(pa.table(cols), str(path))
+    return path
+
+
+class _Ctx:
+    def __init__(self, tmp_path, inputs, params):
+        self.name, self.params, self.members = "t", params, list(inputs)
+        self.overrides = {m: [f"seed={i}"] for i, m in enumerate(inputs)}
+        self._inputs, self._dir = inputs, tmp_path / "out"
+        self._dir.mkdir()
+        self.log, self.summary = logging.getLogger("t"), {}
+
+    def input(self, member, dep):
+        assert dep == "evaluate.episodes"
+        return self._inputs[member]
+
+    def output(self, name):
+        return self._dir / name
+
+
+def _member(dagger, bc):
+    """Two flights per branch 0..4 for each policy; outcomes given per start in job order."""
+    flights = []
+    for policy, outcomes in (("dagger", dagger), ("bc", bc)):
+        for k, success in enumerate(outcomes):
+            flights.append((policy, "seen", k // 2, success))
+    return flights
+
+
+def test_starts_pair_by_regime_branch_and_occurrence(tmp_path):
+    path = _episodes(tmp_path / "e.parquet", [("a", "seen", 3, True), ("a", "seen", 3, False), ("a", "hard", 3, True)])
+    out = load_outcomes(path, "learned")
+    assert out[("a", "seen")] == {("seen", 3, 0): True, ("seen", 3, 1): False}
+    assert out[("a", "hard")] == {("hard", 3, 0): True}
+    assert ("dagger", "seen") not in out  # the similarity row is another perception
+
+
+def test_aggregate_tables_intervals_and_tests(tmp_path):
+    # Member m0: dagger alone succeeds on 5 starts, bc alone on none; m1: 3 vs 1.
+    m0 = _member([True] * 7 + [False] * 3, [True, True] + [False] * 8)
+    m1 = _member([True] * 5 + [False] * 5, [True, False, True] + [False] * 6 + [True])
+    inputs = {"m0": _episodes(tmp_path / "m0.parquet", m0), "m1": _episodes(tmp_path / "m1.parquet", m1)}
+    ctx = _Ctx(tmp_path, inputs, {"comparisons": [["dagger", "bc", "seen"], ["bc", "nosuch", "seen"]]})
+    aggregate(ctx)
+    rows = {(r["policy"], r["regime"]): r for r in json.loads(ctx.output("variants.json").read_text())}
+    dagger = rows[("dagger", "seen")]
+    assert dagger["per_member"] == {"m0": [7, 10], "m1": [5, 10]}
+    assert dagger["pooled"] == pytest.approx(12 / 20) and dagger["mean"] == pytest.approx(0.6)
+    assert dagger["pooled_ci"][0] < 0.6 < dagger["pooled_ci"][1]
+    assert dagger["mean_ci"][0] <= 0.6 <= dagger["mean_ci"][1]
+    comparisons = json.loads(ctx.output("comparisons.json").read_text())
+    assert len(comparisons) == 1  # the comparison with a variant that never flew is skipped
+    c = comparisons[0]
+    # m0: dagger-only on starts 2..6 (5), bc-only none. m1: dagger T T T T T F F F F F against
+    # bc T F T F F F F F F T: dagger-only {1, 3, 4} (3), bc-only {9} (1). Pooled 8 vs 1 of 20 pairs.
+    assert (c["a_only"], c["b_only"], c["pairs"]) == (8, 1, 20)
+    assert c["p_value"] == pytest.approx(2 * (1 + 9) / 512)
+    assert c["seeds_ahead"] == 2 and c["significant"] and c["sentence"].startswith("dagger beats bc")
+    report = ctx.output("report.md").read_text()
+    assert "| dagger | seen | 7/10 | 5/10 |" in report and "dagger beats bc" in report
+    assert ctx.output("success_by_seed.png").stat().st_size > 1000
+    assert ctx.summary == {"members": 2, "variants": 2, "comparisons": 1, "significant": 1}
+    # Ahead in one member only (m1 reversed): the same kind of counts, no claim.
+    m1_rev = _member([True, False, True] + [False] * 6 + [True], [True] * 5 + [False] * 5)
+    inputs["m1"] = _episodes(tmp_path / "m1r.parquet", m1_rev)
+    other = _Ctx(tmp_path / "again", inputs, {"comparisons": [["dagger", "bc", "seen"]]}) if (tmp_path / "again").mkdir() is None else None
+    aggregate(other)
+    c = json.loads(other.output("comparisons.json").read_text())[0]
+    assert (c["seeds_ahead"], c["seeds_behind"]) == (1, 1) and not c["significant"]
+    assert "not significant" in c["sentence"]
