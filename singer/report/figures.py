@@ -221,8 +221,31 @@ def trajectory_xyz(episode: Mapping) -> np.ndarray:
     return traj
 
 
+VIEW_MARGIN_M = 0.25
+
+
+def view_limits(ext, targets: Mapping[str, Sequence[float]] | None = None, paths: Sequence[np.ndarray] = ()
+                ) -> tuple[float, float, float, float]:
+    """(xmin, xmax, ymin, ymax) that hold the occupancy extent, every target and every path
+    point, with a margin: a target on a wall just outside the flyable bounds (the green clock
+    at y = 5.96 m) and a track that ends there stay in the frame."""
+    xs = [ext[0], ext[1]] + [float(t[0]) for t in (targets or {}).values()]
+    ys = [ext[2], ext[3]] + [float(t[1]) for t in (targets or {}).values()]
+    for p in paths:
+        p = np.asarray(p, dtype=np.float64).reshape(-1, 2) if len(p) else np.zeros((0, 2))
+        finite = p[np.all(np.isfinite(p), axis=1)]
+        if len(finite):
+            xs += [float(finite[:, 0].min()), float(finite[:, 0].max())]
+            ys += [float(finite[:, 1].min()), float(finite[:, 1].max())]
+    lo_x, hi_x, lo_y, hi_y = min(xs), max(xs), min(ys), max(ys)
+    pad = lambda lo, hi, a, b: (lo - VIEW_MARGIN_M if lo < a else lo, hi + VIEW_MARGIN_M if hi > b else hi)  # noqa: E731
+    x0, x1 = pad(lo_x, hi_x, ext[0], ext[1])
+    y0, y1 = pad(lo_y, hi_y, ext[2], ext[3])
+    return x0, x1, y0, y1
+
+
 def _draw_scene(ax, occ, ext, targets: Mapping[str, Sequence[float]] | None, *,
-                label_targets: bool = True):
+                label_targets: bool = True, paths: Sequence[np.ndarray] = ()):
     ax.imshow(occ, origin="lower", extent=ext, cmap="Greys", vmin=0, vmax=1.6,
               interpolation="nearest")
     for query in sorted(targets or {}):
@@ -231,8 +254,9 @@ def _draw_scene(ax, occ, ext, targets: Mapping[str, Sequence[float]] | None, *,
                 linestyle="none")
         if label_targets:
             ax.annotate(query, (x, y), textcoords="offset points", xytext=(5, 5), fontsize=7)
-    ax.set_xlim(ext[0], ext[1])
-    ax.set_ylim(ext[2], ext[3])
+    view = view_limits(ext, targets, paths)
+    ax.set_xlim(view[0], view[1])
+    ax.set_ylim(view[2], view[3])
     ax.set_aspect("equal")
     ax.set_xlabel("x (m)")
     ax.set_ylabel("y (m)")
@@ -244,10 +268,12 @@ def plot_topdown_trajectories(path, *, occupancy, extent, episodes: Sequence[Map
     """Episodes' paths over the scene's occupancy, coloured by outcome; starts as circles,
     targets as stars. `episodes` are rows with `traj_pos_m` and `outcome`."""
     occ, ext = _check_occupancy(occupancy, extent)
+    tracks = [trajectory_xyz(e)[:, :2] for e in episodes]
+    view = view_limits(ext, targets, tracks)
     with _default_style():
-        fig = _new_figure(6.4, 6.4 * (ext[3] - ext[2]) / (ext[1] - ext[0]) * 0.9 + 0.8)
+        fig = _new_figure(6.4, 6.4 * (view[3] - view[2]) / (view[1] - view[0]) * 0.9 + 0.8)
         ax = fig.add_subplot(1, 1, 1)
-        _draw_scene(ax, occ, ext, targets)
+        _draw_scene(ax, occ, ext, targets, paths=tracks)
         counts = {o: 0 for o in OUTCOMES}
         for outcome in OUTCOMES:
             paths = [trajectory_xyz(e)[:, :2] for e in episodes if e["outcome"] == outcome]
@@ -325,8 +351,8 @@ def plot_failure_examples(path, *, occupancy, extent, episodes: Sequence[Mapping
         for k, ep in enumerate(episodes):
             ax = fig.add_subplot(2 if has_frames else 1, n, k + 1)
             own = {ep["query"]: targets[ep["query"]]} if targets and ep.get("query") in targets else targets
-            _draw_scene(ax, occ, ext, own, label_targets=False)
             xy = trajectory_xyz(ep)[:, :2]
+            _draw_scene(ax, occ, ext, own, label_targets=False, paths=[xy])
             color = OUTCOME_COLORS.get(ep["outcome"], "black")
             if len(xy):
                 ax.plot(xy[:, 0], xy[:, 1], "-", color=color, linewidth=1.4)

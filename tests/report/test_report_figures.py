@@ -106,3 +106,17 @@ def test_bad_figure_inputs(tmp_path, episodes):
     with pytest.raises(ValueError, match="final_frames"):
         F.plot_failure_examples(tmp_path / "x.png", occupancy=occupancy(), extent=EXTENT, episodes=failed,
                                 final_frames=[None, None])
+
+
+def test_topdown_view_holds_every_target_and_track():
+    from singer.report.figures import view_limits
+
+    ext = (0.0, 8.0, 0.0, 5.5)
+    # The green clock hangs on the wall at y = 5.96, outside the flyable extent; a track ends next to it.
+    targets = {"green clock": (3.0, 5.96, 1.5), "boxes": (7.0, 1.0, 0.3)}
+    track = np.array([[1.0, 1.0], [2.9, 5.8], [np.nan, np.nan]])
+    x0, x1, y0, y1 = view_limits(ext, targets, [track])
+    assert (x0, x1, y0) == (0.0, 8.0, 0.0) and y1 >= 5.96 + 0.2
+    assert view_limits(ext, {}, []) == ext  # nothing outside: the extent itself
+    x0, _, _, _ = view_limits(ext, {}, [np.array([[-1.0, 2.0]])])
+    assert x0 <= -1.0 - 0.2
