@@ -104,6 +104,8 @@ evaluate:
   unseen_per_object: 11
   mcap_episodes: 6
   oracle_backend: similarity
+  hard_heldout_per_branch: 3 # fresh start perturbations per hard branch (new identities): Table 3 without the
+                             # selection bias of re-flying the very starts where DAgger failed
 
 report:
   examples: 4

@@ -187,6 +187,7 @@ class Evaluate:
     unseen_per_object: int = _ge(0)
     mcap_episodes: int = _ge(0)
     oracle_backend: HeatmapBackend = field()
+    hard_heldout_per_branch: int = _ge(0)  # fresh starts per hard branch (0: no held-out hard regime)
 
 
 @dataclass

@@ -1,7 +1,9 @@
 """evaluate: the paper's protocol for every policy variant, plus the oracle-heatmap check.
 
 Regimes: `seen` (rollouts from training branches, `seen_per_object` per object), `unseen`
-(the expert stage's new launches), `hard` (the failure stage's hard branches, same starts).
+(the expert stage's new launches), `hard` (the failure stage's hard branches, same starts),
+`hard_heldout` (fresh start perturbations of the hard branches, `hard_heldout_per_branch` each,
+identities the selection never flew: Table 3 without the selection bias).
 The best Table-1 policy is flown again with the privileged `similarity` heatmaps: the gap
 to its learned-heatmap score is the share of failure that perception causes.
 """
@@ -23,7 +25,7 @@ IQL = ["iql@full", "iql@head"]
 
 
 def episode_jobs(base: dict, refs: dict, seen_per_object: int, launches: dict, hard: list, seed: int,
-                 regimes=("seen", "unseen", "hard"), queries=None) -> list:
+                 regimes=("seen", "unseen", "hard"), queries=None, heldout_per_branch: int = 0) -> list:
     jobs = []
     if "seen" in regimes:
         by_target: dict[int, list[int]] = {}
@@ -40,6 +42,11 @@ def episode_jobs(base: dict, refs: dict, seen_per_object: int, launches: dict, h
         for h in hard:
             b = int(h["branch_id"])
             jobs.append(_job(base, refs["train"][b], b, "hard", list(h["identity"])))
+    if "hard_heldout" in regimes:
+        # Fresh perturbations of the hard branches: same branches, identities no selection flew.
+        for b in sorted({int(h["branch_id"]) for h in hard}):
+            for k in range(int(heldout_per_branch)):
+                jobs.append(_job(base, refs["train"][b], b, "hard_heldout", [seed, "eval-hard-heldout", b, k]))
     return [j for j in jobs if queries is None or j.query in queries]
 
 
@@ -70,16 +77,18 @@ def run(ctx):
         queries = {scene.target(str(q)).query for q in cfg.queries}
     learned = str(ctx.cfg.perception.eval_backend)
 
-    plan = [(name, learned, ("seen", "unseen", "hard") if name == "dagger@centroid" else ("seen", "unseen"))
+    hard_regimes = ("hard", "hard_heldout")
+    plan = [(name, learned, ("seen", "unseen", *hard_regimes) if name == "dagger@centroid" else ("seen", "unseen"))
             for name in TABLE1]
-    plan += [(name, learned, ("unseen", "hard")) for name in IQL]
+    plan += [(name, learned, ("unseen", *hard_regimes)) for name in IQL]
     rows = {k: [] for k in ("policy", "regime", "perception", "query", "episode", "branch_id", "outcome", "success",
                             "collision", "final_distance_m", "steps", "traj_pos_m")}
     logged = []
 
     def fly_policy(name, backend, regimes):
         base = job_base(ctx, backend, ctx.input(f"{name}.weights"), ctx.input(f"{name}.config"))
-        jobs = episode_jobs(base, refs, int(cfg.seen_per_object), launches, hard, ctx.seed, regimes, queries)
+        jobs = episode_jobs(base, refs, int(cfg.seen_per_object), launches, hard, ctx.seed, regimes, queries,
+                            int(cfg.hard_heldout_per_branch))
         jobs = [replace(job, keep_images=len(logged) + i < int(cfg.mcap_episodes) and name == "dagger@centroid")
                 for i, job in enumerate(jobs)]
         results = fly(ctx, jobs, f"evaluate {name} ({backend})", int(ctx.cfg.rollout.eval_batch_size))

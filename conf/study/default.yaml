@@ -18,5 +18,7 @@ params:
     - [dagger@plain, bc@plain, seen]
     - [dagger@centroid, bc@centroid, seen]
     - [dagger@centroid, bc@centroid, unseen]
-    - [iql@full, dagger@centroid, hard]
+    - [iql@full, dagger@centroid, hard]            # the selection starts: biased toward anything but DAgger
     - [iql@head, dagger@centroid, hard]
+    - [iql@full, dagger@centroid, hard_heldout]    # fresh starts of the same branches: the fair comparison
+    - [iql@head, dagger@centroid, hard_heldout]

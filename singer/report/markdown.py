@@ -334,6 +334,28 @@ def figures_section(figures: Mapping[str, str]) -> Section:
     return Section("Figures", "\n".join(body))
 
 
+def _heldout_text(rows: list[dict], baseline: str, perception: str | None) -> str:
+    """Table 3 on fresh starts of the hard branches, and the selection bias it measures: the
+    selection set holds exactly the starts where the baseline failed, so the baseline's
+    success there is near 0 by construction and any other policy gains from chance alone."""
+    if not any(r.get("regime") == "hard_heldout" for r in rows):
+        return ""
+    table = metrics_table(T.table3_hard(rows, baseline=baseline, perception=perception, regime="hard_heldout"))
+    lines = ["On held-out starts of the same hard branches (fresh perturbations, identities the selection "
+             "never flew):", "", table, ""]
+    for policy in (baseline,) + T.IQL_POLICIES:
+        sel = _rate_of(rows, policy=policy, regime="hard", perception=perception)
+        held = _rate_of(rows, policy=policy, regime="hard_heldout", perception=perception)
+        if sel.rate is None or held.rate is None:
+            continue
+        lines.append(f"- `{policy}`: {100 * sel.rate:.1f} % on the selection starts, {100 * held.rate:.1f} % held out "
+                     f"({_signed_points(held.rate - sel.rate)} when the starts are fresh).")
+    lines.append("")
+    lines.append("The baseline's gap between the two is the selection bias; IQL's comparison with DAgger is fair "
+                 "on the held-out starts only. Paired tests over seeds: `make study`.")
+    return "\n".join(lines) + "\n\n"
+
+
 def _rate_of(rows: list[dict], **conditions) -> Rate:
     return T.summarize(T._select(rows, **conditions)).success
 
@@ -530,7 +552,8 @@ def build_report(*, episodes, rounds, curves, sources: Mapping[str, str], figure
         "Table 3: offline IQL vs the DAgger baseline on the hard branches",
         f"The hard branches are those where `{iql_baseline}` failed during failure collection.",
         metrics_table(T.table3_hard(rows, baseline=iql_baseline, perception=perception)), sources, ep,
-        extra="On the unseen launches (all objects):\n\n"
+        extra=_heldout_text(rows, iql_baseline, perception)
+              + "On the unseen launches (all objects):\n\n"
               + metrics_table(T.table3_unseen(rows, baseline=iql_baseline, perception=perception))))
     sections.append(table_section(
         "Unseen launches per variant and object",

@@ -19,7 +19,7 @@ from dataclasses import dataclass, field
 import pyarrow as pa
 
 OUTCOMES = ("success", "collision", "out_of_sight", "timeout")
-REGIMES = ("seen", "unseen", "hard")
+REGIMES = ("seen", "unseen", "hard", "hard_heldout")
 TABLE1_POLICIES = ("bc@plain", "dagger@plain", "bc@centroid", "dagger@centroid")
 IQL_POLICIES = ("iql@full", "iql@head")
 ALL_POLICIES = TABLE1_POLICIES + IQL_POLICIES
@@ -364,13 +364,14 @@ def table2_per_object(episodes, policy: str, *, regime: str = "seen",
 
 
 def table3_hard(episodes, *, baseline: str = IQL_BASELINE,
-                perception: str | None = None) -> list[TableRow]:
-    """Table 3: the DAgger baseline and IQL (full, head) on the hard branches."""
+                perception: str | None = None, regime: str = "hard") -> list[TableRow]:
+    """Table 3: the DAgger baseline and IQL (full, head) on the hard branches: `hard` re-flies
+    the starts that selected them, `hard_heldout` flies fresh starts of the same branches."""
     rows = _rows(episodes)
     perception = _main(rows, perception)
     out = []
     for policy in (baseline,) + IQL_POLICIES:
-        sel = _select(rows, policy=policy, regime="hard", perception=perception)
+        sel = _select(rows, policy=policy, regime=regime, perception=perception)
         paper_key = IQL_BASELINE if policy == baseline else policy
         out.append(TableRow(keys={"policy": policy}, summary=summarize(sel),
                             paper=dict(PAPER_TABLE3_HARD.get(paper_key, {})),

@@ -162,3 +162,20 @@ def test_an_oracle_that_does_worse_removes_no_failures():
     md = build(episodes, None, None, {})
     body = sections(md)["Learned vs oracle heatmaps for Centroid DAgger"]
     assert "removes none of the failures" in body and "-100.0%" not in body
+
+
+def test_table3_shows_held_out_hard_starts_and_the_selection_bias(rounds, curves, sources):
+    from report_testdata import C, S, T as TIMEOUT
+
+    spec = list(SPEC) + [
+        ("dagger@centroid", "hard_heldout", "segmenter", "green clock", [S, S, C, TIMEOUT, S, S], [1, 1, 2, 6, 1, 1]),
+        ("iql@full", "hard_heldout", "segmenter", "green clock", [S, C, C, TIMEOUT, S, C], [1, 2, 2, 6, 1, 2]),
+    ]
+    md = build(make_episodes(spec), rounds, curves, sources)
+    body = next(b for t, b in sections(md).items() if t.startswith("Table 3"))
+    assert "On held-out starts of the same hard branches" in body
+    # dagger@centroid: 1/4 on the selection starts, 4/6 held out; iql@full: 2/4 and 2/6.
+    assert "`dagger@centroid`: 25.0 % on the selection starts, 66.7 % held out (+41.7 pts" in body
+    assert "`iql@full`: 50.0 % on the selection starts, 33.3 % held out (-16.7 pts" in body
+    plain = build(make_episodes(SPEC), rounds, curves, sources)
+    assert "held-out starts" not in plain  # no held-out rows: no held-out table

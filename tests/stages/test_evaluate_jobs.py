@@ -1,0 +1,42 @@
+"""The evaluation's job lists: every regime's starts, and held-out hard starts that share the
+hard branches but none of the selection's identities."""
+
+import numpy as np
+
+from singer.learn.jobs import PerceptionPaths, PolicyPaths, WorldPaths, start_state
+from stages.evaluate import episode_jobs
+
+
+class Ref:
+    t = np.zeros(3)
+    x = np.tile(np.array([1.0, 2.0, 1.2, 0, 0, 0, 1.0, 0, 0, 0]), (3, 1))
+    u = np.zeros((3, 4))
+
+
+BASE = {"world": WorldPaths("a.ply", "a.yaml", "f.npz"), "perception": PerceptionPaths("learned", "a.ply", "a.yaml"),
+        "policy": PolicyPaths("p.safetensors", "p.json"), "image_size": (64, 36), "sim": {},
+        "augment": {"pos_m": 0.4, "vel_mps": 0.4, "quat": 0.2, "mass_frac": 0.3, "thrust_frac": 0.3}, "mpc": {}}
+REFS = {"train": {b: (b // 100, f"q{b // 100}", Ref) for b in (0, 1, 2, 100, 101)},
+        "unseen": {500: (0, "q0", Ref)}}
+HARD = [{"branch_id": 1, "identity": [0, "failures", 1, 0]}, {"branch_id": 1, "identity": [0, "failures", 1, 3]},
+        {"branch_id": 101, "identity": [0, "failures", 101, 2]}]
+
+
+def test_held_out_hard_starts_share_branches_not_identities():
+    jobs = episode_jobs(BASE, REFS, 2, {500}, HARD, 0, regimes=("seen", "unseen", "hard", "hard_heldout"),
+                        heldout_per_branch=3)
+    by_regime = {}
+    for job in jobs:
+        by_regime.setdefault(job.regime, []).append(job)
+    assert len(by_regime["seen"]) == 2 * 2 and len(by_regime["unseen"]) == 1
+    selection, heldout = by_regime["hard"], by_regime["hard_heldout"]
+    assert [j.identity for j in selection] == [tuple(h["identity"]) for h in HARD]
+    assert len(heldout) == 3 * 2  # three fresh starts per distinct hard branch
+    assert {j.branch_id for j in heldout} == {j.branch_id for j in selection} == {1, 101}
+    assert not {j.identity for j in heldout} & {j.identity for j in selection}
+    assert len({j.identity for j in jobs}) == len(jobs)  # unique over every regime
+    starts = [start_state(j)[0] for j in heldout + selection]
+    assert len({s.tobytes() for s in starts}) == len(starts)  # each identity perturbs its own start
+    assert all(j.perturb for j in heldout)
+    none = episode_jobs(BASE, REFS, 1, set(), HARD, 0, regimes=("hard_heldout",), heldout_per_branch=0)
+    assert none == []
