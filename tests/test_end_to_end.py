@@ -175,3 +175,34 @@ def test_changing_bc_epochs_reruns_only_bc_and_what_depends_on_it(tiny_run):
     assert {s for s, v in statuses.items() if v == "ran"} <= rerun
     assert {"bc@plain", "bc@centroid"} <= {s for s, v in statuses.items() if v == "ran"}
     assert all(statuses[s] == "cached" for s in ("scene", "expert", "augment", "perception_train", "heatmaps"))
+
+
+def test_a_two_seed_study_runs_end_to_end(tiny_run):
+    """`singer study` on the real pipeline: seed 0 is the fixture's run (cached), seed 1 runs;
+    the aggregate has per-seed rows, intervals and one McNemar row per comparison."""
+    project, _ = tiny_run
+    (project / "conf/study/tiny2.yaml").write_text(
+        "members:\n  seed0: [profile=tiny]\n  seed1: [profile=tiny, seed=1]\n"
+        "inputs: [evaluate.episodes]\naggregate: singer.report.study:aggregate\npublish: reports/study/${name}\n"
+        "params:\n  perception: learned\n  comparisons:\n"
+        "    - [dagger@centroid, bc@centroid, seen]\n    - [iql@full, dagger@centroid, hard_heldout]\n")
+    result = json.loads(singer(project, "study", "tiny2", "--json").stdout)
+    assert result["status"] == "ran" and result["members"] == {"seed0": 0, "seed1": 0}
+    folder = project / "reports/study/tiny2"
+    variants = json.loads((folder / "variants.json").read_text())
+    dagger = next(v for v in variants if v["policy"] == "dagger@centroid" and v["regime"] == "seen")
+    assert set(dagger["per_member"]) == {"seed0", "seed1"}
+    assert dagger["pooled_ci"][0] <= dagger["pooled"] <= dagger["pooled_ci"][1]
+    assert dagger["mean_ci"][0] <= dagger["mean"] <= dagger["mean_ci"][1]
+    comparisons = json.loads((folder / "comparisons.json").read_text())
+    # One row per comparison whose variants both flew (tiny may find no hard branch in a seed).
+    pairs = [(c["a"], c["b"], c["regime"]) for c in comparisons]
+    assert pairs[0] == ("dagger@centroid", "bc@centroid", "seen")
+    assert pairs[1:] in ([], [("iql@full", "dagger@centroid", "hard_heldout")])
+    assert all(0.0 <= c["p_value"] <= 1.0 and c["seeds"] == 2 for c in comparisons)
+    assert "## Paired comparisons" in (folder / "report.md").read_text()
+    again = json.loads(singer(project, "study", "tiny2", "--json").stdout)
+    assert again["status"] == "cached" and again["key"] == result["key"]
+    tree = json.loads(singer(project, "lineage", "study@tiny2", "--json").stdout)["lineage"]
+    assert {e["dep"] for e in tree["inputs"]} == {"seed0/evaluate.episodes", "seed1/evaluate.episodes"}
+    assert all(e["producer"]["name"] == "evaluate" for e in tree["inputs"])
