@@ -11,6 +11,7 @@ seed: 0
 
 engine:
   strict_env: false         # true: third-party package versions the stage imports enter its cache key
+  jobs: 1                   # stages run at once: independent ones (bc@plain, bc@centroid) in child processes
 
 collision:
   voxel_m: 0.05

@@ -39,6 +39,7 @@ class Engine:
     """`engine`: how the pipeline engine keys stages."""
 
     strict_env: bool  # third-party package versions a stage imports enter its cache key
+    jobs: int = _ge(1)  # stages run at once (independent ones, each in a child process); not in any key
 
 
 @dataclass

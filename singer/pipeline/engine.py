@@ -170,6 +170,10 @@ class Project:
         self.executor_config = dict(self.config.get("executor") or {})
         engine_cfg = self.config.get("engine") or {}
         self.strict_env = bool(engine_cfg.get("strict_env", False)) if isinstance(engine_cfg, dict) else False
+        jobs = engine_cfg.get("jobs", 1) if isinstance(engine_cfg, dict) else 1
+        if not isinstance(jobs, int) or isinstance(jobs, bool) or jobs < 1:
+            raise PipelineError(f"config: engine.jobs must be an integer >= 1, got {jobs!r}")
+        self.jobs = jobs
         self._code_memo: dict[str, dict[str, str]] = {}
         self._closure_memo: dict[tuple, Closure] = {}
         self._file_memo: dict[str, str] = {}
@@ -602,30 +606,123 @@ class Runner:
         self.store.root.mkdir(parents=True, exist_ok=True)
         self.store.clean_stale_staging()
         results: dict[str, StageResult] = {}
+        if self.project.jobs > 1:
+            try:
+                return self._run_concurrently(order, forced, results)
+            finally:
+                self._close()
         try:
             for name in order:
                 if any(r.out_of_space for r in results.values()):
                     results[name] = StageResult(name, "skipped", 0.0, None)
                     continue
-                result = self._one(spec.stages[name], results, name in forced)
-                results[name] = result
-                if spec.stages[name].publish and result.status in ("ran", "cached"):
-                    self._publish(spec.stages[name], result)
-                line = f"{result.stage}  {result.status}  {result.seconds:.2f}s"
-                self.echo(line)
-                if result.out_of_space:
-                    self.err(f"singer: stage '{result.stage}': {result.error}")
-                elif result.error:
-                    self.err("\n".join("  " + l for l in result.error.rstrip().splitlines()))
+                results[name] = self._one(spec.stages[name], results, name in forced)
+                self._report(spec.stages[name], results[name])
         finally:
-            try:
-                self.project.close()
-            except OSError as error:  # the stat/import caches are only speed-ups (a full disk)
-                self.err(f"singer: could not save the hash caches: {error}")
-            from singer.pipeline.executor import shutdown_ray
-
-            shutdown_ray()
+            self._close()
         return [results[n] for n in order]
+
+    def _close(self) -> None:
+        try:
+            self.project.close()
+        except OSError as error:  # the stat/import caches are only speed-ups (a full disk)
+            self.err(f"singer: could not save the hash caches: {error}")
+        from singer.pipeline.executor import shutdown_ray
+
+        shutdown_ray()
+
+    def _report(self, stage: Stage, result: StageResult) -> None:
+        if stage.publish and result.status in ("ran", "cached"):
+            self._publish(stage, result)
+        self.echo(f"{result.stage}  {result.status}  {result.seconds:.2f}s")
+        if result.out_of_space:
+            self.err(f"singer: stage '{result.stage}': {result.error}")
+        elif result.error:
+            self.err("\n".join("  " + l for l in result.error.rstrip().splitlines()))
+
+    def _run_concurrently(self, order: list[str], forced: set[str], results: dict[str, StageResult]) -> list[StageResult]:
+        """`engine.jobs` > 1: a stage whose inputs are ready and whose key is not cached runs
+        in a child `singer run STAGE` process, up to `jobs` at a time, so independent stages
+        (the two BC variants, the two DAgger variants) overlap. Each child computes the same
+        key, takes the same lock and writes the same record as an in-process run, so results
+        and the cache are the same as with jobs = 1; only the wall time changes."""
+        import subprocess
+
+        spec = self.project.spec
+        pending = list(order)
+        running: dict[str, tuple] = {}  # name -> (process, key, t0)
+        try:
+            while pending or running:
+                progressed = False
+                for name in list(pending):
+                    stage = spec.stages[name]
+                    if any(p not in results for p in stage.dep_stages):
+                        continue
+                    if any(results[p].status in ("failed", "skipped") for p in stage.dep_stages) or any(
+                            r.out_of_space for r in results.values()):
+                        results[name] = StageResult(name, "skipped", 0.0, None)
+                        pending.remove(name)
+                        self._report(stage, results[name])
+                        progressed = True
+                        continue
+                    t0 = time.perf_counter()
+                    inputs = {dep: results[split_dep(dep)[0]].outputs[split_dep(dep)[1]] for dep in stage.deps}
+                    key = key_of(self.project.material(stage, inputs))
+                    record = self.store.read_record(key)
+                    if name not in forced and self.store.record_complete(record):
+                        self.store.update_ref(stage.name, key, _now())
+                        results[name] = self._cached(stage, key, record, t0)
+                        pending.remove(name)
+                        self._report(stage, results[name])
+                        progressed = True
+                        continue
+                    if len(running) >= self.project.jobs:
+                        continue
+                    # The child runs its stage in-process (engine.jobs=1; not in any key).
+                    overrides = [o for o in self.project.overrides if not o.lstrip("+~").startswith("engine.jobs=")]
+                    command = [sys.executable, "-m", "singer", "--project", str(self.project.root), "run", name,
+                               *overrides, "++engine.jobs=1", "--json"] + (["--force", name] if name in forced else [])
+                    running[name] = (subprocess.Popen(command, stdout=subprocess.PIPE, text=True), key, t0)
+                    pending.remove(name)
+                    progressed = True
+                for name, (proc, key, t0) in list(running.items()):
+                    if proc.poll() is None:
+                        continue
+                    out = proc.stdout.read()
+                    proc.stdout.close()
+                    del running[name]
+                    results[name] = self._child_result(spec.stages[name], key, t0, proc.returncode, out)
+                    self._report(spec.stages[name], results[name])
+                    progressed = True
+                if not progressed:
+                    time.sleep(0.05)
+        except BaseException:
+            for proc, _, _ in running.values():
+                proc.terminate()
+            for proc, _, _ in running.values():
+                proc.wait()
+            raise
+        return [results[n] for n in order]
+
+    def _child_result(self, stage: Stage, key: str, t0: float, returncode: int, stdout: str) -> StageResult:
+        wall = time.perf_counter() - t0
+        try:
+            rows = {r["stage"]: r for r in json.loads(stdout or "[]")}
+        except ValueError:
+            rows = {}
+        row = rows.get(stage.name)
+        record = self.store.read_record(key)
+        if row is not None and row.get("key") != key:
+            return StageResult(stage.name, "failed", wall, key, error=f"the child run computed key {row.get('key')}, "
+                               f"this run {key}: the project changed while it ran")
+        if row is not None and row["status"] in ("ran", "cached") and self.store.record_complete(record):
+            outputs = {n: o["hash"] for n, o in record["outputs"].items()}
+            return StageResult(stage.name, row["status"], wall, key, outputs)
+        error = (record or {}).get("error") or {}
+        text = f"{error.get('type')}: {error.get('message')}" if error.get("bad_input") else error.get("traceback")
+        return StageResult(stage.name, "failed", wall, key,
+                           error=text or f"`singer run {stage.name}` exited {returncode}",
+                           bad_input=bool(error.get("bad_input")) or returncode == 2)
 
     def _one(self, stage: Stage, results: dict[str, StageResult], forced: bool) -> StageResult:
         t0 = time.perf_counter()
