@@ -151,12 +151,18 @@ class Verdict:
 
     def sentence(self) -> str:
         t = self.test
-        numbers = (f"{t.a_only} vs {t.b_only} discordant of {t.pairs} paired starts, "
-                   f"exact McNemar p = {format_p(t.p_value)}; ahead in {self.seeds_ahead} of {self.seeds} seeds")
+        p = format_p(t.p_value)
+        p_text = f"p {p}" if p.startswith("<") else f"p = {p}"
         if self.significant:
-            winner, loser = (self.a, self.b) if self.direction > 0 else (self.b, self.a)
-            return f"{winner} beats {loser} ({numbers})."
-        return f"{self.a} vs {self.b}: the difference is not significant ({numbers})."
+            if self.direction > 0:
+                winner, loser, wins, losses, ahead = self.a, self.b, t.a_only, t.b_only, self.seeds_ahead
+            else:
+                winner, loser, wins, losses, ahead = self.b, self.a, t.b_only, t.a_only, self.seeds_behind
+            return (f"{winner} beats {loser} ({wins} vs {losses} discordant of {t.pairs} paired starts, "
+                    f"exact McNemar {p_text}; ahead in {ahead} of {self.seeds} seeds).")
+        return (f"{self.a} vs {self.b}: the difference is not significant ({t.a_only} vs {t.b_only} discordant of "
+                f"{t.pairs} paired starts, exact McNemar {p_text}; {self.a} ahead in {self.seeds_ahead} and "
+                f"behind in {self.seeds_behind} of {self.seeds} seeds).")
 
 
 def compare(a: str, b: str, outcomes_a: Mapping, outcomes_b: Mapping) -> Verdict:

@@ -104,7 +104,8 @@ def test_a_claim_needs_p_below_005_and_a_majority_of_seeds():
     # B ahead: the sentence names B as the winner.
     a, b = _seeded({0: (0, 4, 5, 5), 1: (0, 4, 5, 5)})
     verdict = compare("iql", "dagger", a, b)
-    assert verdict.significant and verdict.sentence().startswith("dagger beats iql")
+    assert verdict.significant and verdict.sentence().startswith("dagger beats iql (8 vs 0 discordant")
+    assert "p = 0.008; ahead in 2 of 2 seeds" in verdict.sentence()
     # All concordant.
     a, b = _seeded({0: (0, 0, 5, 5)})
     verdict = compare("x", "y", a, b)
