@@ -682,7 +682,12 @@ class Runner:
                     overrides = [o for o in self.project.overrides if not o.lstrip("+~").startswith("engine.jobs=")]
                     command = [sys.executable, "-m", "singer", "--project", str(self.project.root), "run", name,
                                *overrides, "++engine.jobs=1", "--json"] + (["--force", name] if name in forced else [])
-                    running[name] = (subprocess.Popen(command, stdout=subprocess.PIPE, text=True), key, t0)
+                    from singer.pipeline.executor import _set_pdeathsig
+
+                    # The child dies with this run (SIGKILL on Linux), as pool workers do.
+                    running[name] = (subprocess.Popen(command, stdout=subprocess.PIPE, text=True,
+                                                      preexec_fn=_set_pdeathsig if sys.platform == "linux" else None),
+                                     key, t0)
                     pending.remove(name)
                     progressed = True
                 for name, (proc, key, t0) in list(running.items()):
