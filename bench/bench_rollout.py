@@ -103,8 +103,6 @@ def _two_workers(size: int, width: int, height: int, max_steps: int, steps_per_r
 
 def main(width: int = 64, height: int = 36, batch_sizes=(1, 8, 32, 64), steps_per_run: int = 1500,
          max_steps: int = 60, threads: int = 2, worker_batches=(8, 32)) -> dict:
-    from singer.learn.rollout import fly_policy_batch  # noqa: F401 (fail early when the path is broken)
-
     fly = _world(width, height, threads, max_steps)
     fly(4)  # warm-up: JIT, first calls
     rows = {}

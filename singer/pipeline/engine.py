@@ -668,10 +668,9 @@ class Runner:
                     t0 = time.perf_counter()
                     inputs = {dep: results[split_dep(dep)[0]].outputs[split_dep(dep)[1]] for dep in stage.deps}
                     key = key_of(self.project.material(stage, inputs))
-                    record = self.store.read_record(key)
-                    if name not in forced and self.store.record_complete(record):
-                        self.store.update_ref(stage.name, key, _now())
-                        results[name] = self._cached(stage, key, record, t0)
+                    cached = None if name in forced else self._if_cached(stage, key, t0)
+                    if cached is not None:
+                        results[name] = cached
                         pending.remove(name)
                         self._report(stage, results[name])
                         progressed = True
@@ -738,19 +737,17 @@ class Runner:
         input_keys = {dep: results[split_dep(dep)[0]].key for dep in stage.deps}
         material = self.project.material(stage, inputs)
         key = key_of(material)
-        record = self.store.read_record(key)
-        if not forced and self.store.record_complete(record):
-            self.store.update_ref(stage.name, key, _now())
-            return self._cached(stage, key, record, t0)
+        cached = None if forced else self._if_cached(stage, key, t0)
+        if cached is not None:
+            return cached
         lock = self.store.lock(key)
         if not lock.acquire(blocking=False):
             self.err(f"[{stage.name}] waiting for another run computing key {key[:12]}")
             lock.acquire()
         try:
-            record = self.store.read_record(key)
-            if not forced and self.store.record_complete(record):
-                self.store.update_ref(stage.name, key, _now())
-                return self._cached(stage, key, record, t0)
+            cached = None if forced else self._if_cached(stage, key, t0)
+            if cached is not None:
+                return cached
             return self._execute(stage, key, material, inputs, input_keys, t0)
         finally:
             lock.release()
@@ -758,12 +755,16 @@ class Runner:
     def _publish(self, stage: Stage, result: StageResult) -> None:
         """Copy the stage's outputs to its `publish` folder, so that folder always shows this
         run's outputs, also when they came from the cache. Each file is replaced atomically."""
-        dest = self.project.root / stage.publish
-        dest.mkdir(parents=True, exist_ok=True)
-        for name, file_name in stage.outs.items():
-            partial = dest / f".{file_name}.{os.getpid()}.partial"
-            shutil.copyfile(self.store.object_path(result.outputs[name]), partial)
-            os.replace(partial, dest / file_name)
+        publish_copies(self.project.root / stage.publish,
+                       {file_name: self.store.object_path(result.outputs[name]) for name, file_name in stage.outs.items()})
+
+    def _if_cached(self, stage: Stage, key: str, t0: float) -> StageResult | None:
+        """The cached result when `key` has a complete run (its ref is moved to it), else None."""
+        record = self.store.read_record(key)
+        if not self.store.record_complete(record):
+            return None
+        self.store.update_ref(stage.name, key, _now())
+        return self._cached(stage, key, record, t0)
 
     def _cached(self, stage: Stage, key: str, record: dict, t0: float) -> StageResult:
         outputs = {n: o["hash"] for n, o in record["outputs"].items()}
@@ -893,6 +894,15 @@ class Runner:
     def _finish_log(logger: logging.Logger, handler: logging.Handler) -> None:
         logger.removeHandler(handler)
         handler.close()
+
+
+def publish_copies(dest: Path, files: dict[str, Path]) -> None:
+    """Copy each source to dest/name, each replaced atomically (a reader never sees half a file)."""
+    dest.mkdir(parents=True, exist_ok=True)
+    for file_name, source in files.items():
+        partial = dest / f".{file_name}.{os.getpid()}.partial"
+        shutil.copyfile(source, partial)
+        os.replace(partial, dest / file_name)
 
 
 def _out_of_space(error: BaseException | None) -> bool:

@@ -31,7 +31,6 @@ from __future__ import annotations
 import json
 import logging
 import os
-import shutil
 import sys
 import time
 import traceback
@@ -265,11 +264,7 @@ def run_study(project_dir, name: str, overrides: list[str] | None = None, *, ech
 
 
 def _publish(project_dir, spec: StudySpec, store, outputs: dict[str, dict]) -> None:
-    if not spec.publish:
-        return
-    dest = Path(project_dir) / spec.publish
-    dest.mkdir(parents=True, exist_ok=True)
-    for name, out in outputs.items():
-        partial = dest / f".{name}.{os.getpid()}.partial"
-        shutil.copyfile(store.object_path(out["hash"]), partial)
-        os.replace(partial, dest / name)
+    from singer.pipeline.engine import publish_copies
+
+    if spec.publish:
+        publish_copies(Path(project_dir) / spec.publish, {n: store.object_path(o["hash"]) for n, o in outputs.items()})
