@@ -195,7 +195,7 @@ class Episode:
                  settle_steps: int | None = frames.CONTROL_HZ, settle_speed: float = 0.2,
                  occlusion_margin: float = 0.3, los_resolution: float = 0.05,
                  los_clearance: float = 0.05):
-        start = np.asarray(start_state, dtype=np.float64).reshape(-1)
+        start = np.array(start_state, dtype=np.float64).reshape(-1)  # a copy: the caller's array stays as it was
         if start.shape != (frames.STATE_DIM,) or not np.all(np.isfinite(start)):
             raise ValueError(f"start state must be 10 finite numbers (p, v, q wxyz), got {start_state!r}")
         qn = np.linalg.norm(start[frames.QUAT])

@@ -59,6 +59,18 @@ def run(ep, u=HOVER):
     return infos
 
 
+def test_the_start_state_argument_is_not_modified(world):
+    # The episode normalizes its own copy of the quaternion; the caller's array (a shared
+    # reference state, a list of starts) keeps its bits.
+    start = facing([4.5, 3.2, 1.5], CENTROID)
+    start[6:10] *= 1.0 + 1e-9
+    before = start.copy()
+    ep = make(world, start)
+    run(ep)
+    np.testing.assert_array_equal(start, before)
+    assert np.linalg.norm(ep.log().states[0][6:10]) == pytest.approx(1.0, abs=1e-15)
+
+
 def test_settled_hover_at_the_goal_is_an_early_success(world):
     ep = make(world, facing([4.5, 3.2, 1.5], CENTROID))
     infos = run(ep)

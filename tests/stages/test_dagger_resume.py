@@ -22,6 +22,16 @@ def round_records(store) -> dict[int, dict]:
     return records
 
 
+def substep_files(store) -> dict[str, dict]:
+    """Every dagger@plain sub-step's files, by name and identity."""
+    out = {}
+    for record in (store / "substeps").glob("*.json"):
+        doc = json.loads(record.read_text())
+        if doc.get("stage") == "dagger@plain":
+            out[f"{doc['name']} {json.dumps(doc['identity'], sort_keys=True)}"] = doc["files"]
+    return out
+
+
 def finished_rounds(store) -> set[int]:
     return set(round_records(store))
 
@@ -31,12 +41,13 @@ def output_hashes(project, store, stage, args) -> dict[str, str]:
     return {o["name"]: o["hash"] for o in shown["outputs"]}
 
 
-def test_dagger_resumes_after_a_kill(project, tmp_path):
+def test_dagger_resumes_after_a_kill(tiny_bc, tmp_path):
+    project, bc_store = tiny_bc
     store = tmp_path / "store"
     args = ["profile=tiny", "dagger.rounds=2", "executor.workers=1"]
-    run_project(project, store, "run", "bc@plain", *args)
+    shutil.copytree(bc_store, store, symlinks=True)
     clean_store = tmp_path / "clean-store"  # for an uninterrupted run from the same BC policy
-    shutil.copytree(store, clean_store, symlinks=True)
+    shutil.copytree(bc_store, clean_store, symlinks=True)
     cmd = [sys.executable, "-m", "singer", "--project", str(project), "run", "dagger@plain", *args]
     proc = subprocess.Popen(cmd, cwd=project, env=singer_env(store), stdout=subprocess.DEVNULL,
                             stderr=subprocess.DEVNULL)
@@ -80,4 +91,15 @@ def test_dagger_resumes_after_a_kill(project, tmp_path):
     # An uninterrupted run from the same BC policy ends with the same bytes.
     straight = run_project(project, clean_store, "run", "dagger@plain", *args)
     assert 'sub-step round {"round":1}: done' in straight.stderr
+    # Sub-step by sub-step first, so a mismatch names the step and the files that differ.
+    resumed_steps, straight_steps = substep_files(store), substep_files(clean_store)
+    assert sorted(resumed_steps) == sorted(straight_steps)
+    differing = {step: sorted(name for name, digest in files.items() if straight_steps[step].get(name) != digest)
+                 for step, files in resumed_steps.items()}
+    differing = {step: names for step, names in differing.items() if names}
+    straight_records = round_records(clean_store)
+    assert not differing, (f"sub-step files differ between the resumed and the uninterrupted run: {differing}; "
+                           + "; ".join(f"round {r}: {(store / 'substeps' / records[r]['key'] / 'round.json').read_text()} vs "
+                                       f"{(clean_store / 'substeps' / straight_records[r]['key'] / 'round.json').read_text()}"
+                                       for r in (1, 2)))
     assert output_hashes(project, clean_store, "dagger@plain", args) == outputs

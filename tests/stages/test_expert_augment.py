@@ -1,47 +1,56 @@
 """The expert and augment stages at profile=tiny: expert flights succeed, and augmentation
-is deterministic for a seed and independent of the number of workers."""
+is deterministic for a seed and independent of the number of workers; a DAgger round on Ray
+gives the bytes of the local run. All start from the session's tiny run (`tiny_bc`)."""
 
 import hashlib
 import json
+import shutil
 from pathlib import Path
 
 from conftest_stages import run_project
 
-
-def samples_digest(project: Path, store: Path, workers: int) -> tuple[str, dict]:
-    run_project(project, store, "run", "augment", "profile=tiny", f"executor.workers={workers}")
-    out = store.parent / f"samples-{workers}.parquet"
-    run_project(project, store, "export", "profile=tiny", "augment.samples", str(out))
-    shown = json.loads(run_project(project, store, "show", "expert", "profile=tiny", "--json").stdout)
-    return hashlib.sha256(out.read_bytes()).hexdigest(), shown
+TINY = ["profile=tiny"]
 
 
-def test_augment_is_identical_with_one_and_two_workers(project, tmp_path):
-    one, shown = samples_digest(project, tmp_path / "store1", 1)
-    two, _ = samples_digest(project, tmp_path / "store2", 2)
-    assert one == two
-    summary = json.dumps(shown)
-    assert "branches_failed" in summary
+def exported_digest(project: Path, store: Path, artifact: str, out: Path) -> str:
+    run_project(project, store, "export", *TINY, artifact, str(out))
+    return hashlib.sha256(out.read_bytes()).hexdigest()
 
 
-def test_expert_flights_on_tiny_succeed_without_collision(project, tmp_path):
-    store = tmp_path / "store"
-    run_project(project, store, "run", "expert", "profile=tiny", "executor.workers=1")
-    record = json.loads(run_project(project, store, "show", "expert", "profile=tiny", "--json").stdout)
-    text = json.dumps(record)
+def copied(store: Path, dest: Path) -> Path:
+    shutil.copytree(store, dest, symlinks=True)
+    return dest
+
+
+def test_augment_is_identical_with_one_and_two_workers(tiny_bc, tmp_path):
+    project, store = tiny_bc
+    one = exported_digest(project, store, "augment.samples", tmp_path / "samples-1.parquet")
+    two_store = copied(store, tmp_path / "store2")
+    # Forget augment's cached rollout sub-steps, so two workers really fly them again.
+    for record in (two_store / "substeps").glob("*.json"):
+        if json.loads(record.read_text()).get("stage") == "augment":
+            shutil.rmtree(two_store / "substeps" / record.stem)
+            record.unlink()
+    rerun = run_project(project, two_store, "run", "augment", *TINY, "executor.workers=2", "--force", "augment")
+    assert "sub-step rollouts" in rerun.stderr and ": done" in rerun.stderr and ": cached" not in rerun.stderr
+    assert exported_digest(project, two_store, "augment.samples", tmp_path / "samples-2.parquet") == one
+
+
+def test_expert_flights_on_tiny_succeed_without_collision(tiny_bc):
+    project, store = tiny_bc
+    record = json.loads(run_project(project, store, "show", "expert", *TINY, "--json").stdout)
     summary = record.get("summary") or {}
-    assert summary, f"no summary in {text[:400]}"
+    assert summary, f"no summary in {json.dumps(record)[:400]}"
+    assert "branches_failed" in summary
     assert summary["branches_failed"] == 0 and summary["expert_collisions"] == 0
     assert summary["branches_kept"] >= 3
 
 
-def test_a_tiny_dagger_round_on_ray_matches_the_local_run(project, tmp_path):
+def test_a_tiny_dagger_round_on_ray_matches_the_local_run(tiny_bc, tmp_path):
+    project, store = tiny_bc
     digests = {}
-    for executor in ("executor=ray", "executor=local"):
-        store = tmp_path / executor.split("=")[1]
-        extra = ["executor.workers=2"] if executor == "executor=ray" else ["executor.workers=1"]
-        run_project(project, store, "run", "dagger@plain", "profile=tiny", executor, *extra)
-        out = tmp_path / f"rounds-{executor}.parquet"
-        run_project(project, store, "export", "profile=tiny", "dagger@plain.rounds", str(out))
-        digests[executor] = hashlib.sha256(out.read_bytes()).hexdigest()
-    assert digests["executor=ray"] == digests["executor=local"]
+    for executor, workers in (("ray", 2), ("local", 1)):
+        run_store = copied(store, tmp_path / executor)
+        run_project(project, run_store, "run", "dagger@plain", *TINY, f"executor={executor}", f"executor.workers={workers}")
+        digests[executor] = exported_digest(project, run_store, "dagger@plain.rounds", tmp_path / f"rounds-{executor}.parquet")
+    assert digests["ray"] == digests["local"]
