@@ -22,6 +22,8 @@ YAML (same stem + `.yaml` by default):
     label_names: [floor, wall, ...]      # required when the PLY has `label`
     bounds: [[x0, y0, z0], [x1, y1, z1]]
     start_regions: {seen: [[..], [..]], unseen: [[..], [..]]}   # optional
+    absent_queries: [red chair, blue bicycle]   # optional: queries naming nothing here
+    distractors: {green clock: [red clock]}     # optional: target query -> look-alike labels
     targets:
       - {query: green clock, label: green clock, centroid: [x, y, z], r1: 2.0, r2: 0.45}
 
@@ -39,7 +41,7 @@ from pathlib import Path
 import numpy as np
 import yaml
 
-from .scene import SH_C0, Scene, Target
+from .scene import SH_C0, Scene, Target, absent_query_clashes
 
 UNLABELED = "scene"
 _MAX_HEADER_BYTES = 1 << 20
@@ -240,7 +242,7 @@ def _read_metadata(path: Path) -> dict:
         raise SceneFormatError(f"{path}: malformed YAML ({exc})") from exc
     if not isinstance(meta, dict):
         raise SceneFormatError(f"{path}: scene metadata must be a mapping, got {type(meta).__name__}")
-    known = {"name", "label_names", "bounds", "start_regions", "targets"}
+    known = {"name", "label_names", "bounds", "start_regions", "targets", "absent_queries", "distractors"}
     unknown = sorted(set(meta) - known)
     if unknown:
         raise SceneFormatError(f"{path}: unknown keys {unknown}; expected some of {sorted(known)}")
@@ -326,6 +328,7 @@ def read_scene(ply_path: str | Path, yaml_path: str | Path | None = None) -> Sce
             radii.append(float(value))
         targets.append(Target(query, label_id, centroid, radii[0], radii[1]))
 
+    absent, distractors = _verification_metadata(yaml_path, meta, label_names, targets)
     return Scene(
         means=g["means"].astype(np.float32),
         log_scales=g["log_scales"].astype(np.float32),
@@ -338,7 +341,34 @@ def read_scene(ply_path: str | Path, yaml_path: str | Path | None = None) -> Sce
         targets=targets,
         start_regions=start_regions,
         name=str(meta.get("name", ply_path.stem)),
+        absent_queries=absent,
+        distractors=distractors,
     )
+
+
+def _verification_metadata(yaml_path, meta: dict, label_names: list[str], targets) -> tuple[list[str], dict]:
+    """`absent_queries` must name no label or target; `distractors` maps target queries to labels."""
+    absent = meta.get("absent_queries") or []
+    if not isinstance(absent, list) or not all(isinstance(q, str) and q.strip() for q in absent):
+        raise SceneFormatError(f"{yaml_path}: absent_queries must be a list of non-empty strings")
+    clashing = absent_query_clashes(absent, label_names, targets)
+    if clashing:
+        raise SceneFormatError(f"{yaml_path}: absent_queries {clashing} name labels or targets of this scene")
+    distractors = meta.get("distractors") or {}
+    if not isinstance(distractors, dict):
+        raise SceneFormatError(f"{yaml_path}: distractors must be a mapping of target query -> list of labels")
+    queries = {t.query for t in targets}
+    out = {}
+    for query, labels in distractors.items():
+        if query not in queries:
+            raise SceneFormatError(f"{yaml_path}: distractors: {query!r} is not a target query ({sorted(queries)})")
+        if not isinstance(labels, list) or not labels:
+            raise SceneFormatError(f"{yaml_path}: distractors[{query!r}] must be a non-empty list of labels")
+        for label in labels:
+            if label not in label_names:
+                raise SceneFormatError(f"{yaml_path}: distractors[{query!r}]: unknown label {label!r}")
+        out[str(query)] = [str(v) for v in labels]
+    return [str(q) for q in absent], out
 
 
 # ---------------------------------------------------------------------------- writing
@@ -374,6 +404,8 @@ def _metadata(scene: Scene) -> dict:
         "label_names": [str(s) for s in scene.label_names],
         "bounds": box(scene.bounds),
         "start_regions": {str(k): box(v) for k, v in sorted(scene.start_regions.items())},
+        "absent_queries": [str(q) for q in scene.absent_queries],
+        "distractors": {str(k): [str(v) for v in vs] for k, vs in sorted(scene.distractors.items())},
         "targets": [{
             "query": t.query,
             "label": scene.label_names[t.label_id],

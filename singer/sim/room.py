@@ -64,6 +64,9 @@ LABEL_NAMES = [
 ]
 TARGET_RADII = {"green clock": 1.6, "leafblower": 1.6, "boxes": 1.8}  # r1, m: goals must lie inside the 2 m success radius
 TARGET_CLEARANCE = 0.45  # r2, m
+ABSENT_QUERIES = ["red chair", "blue bicycle"]  # nothing in the room answers them
+# Look-alikes of each target (same kind, or same colour and size), for the distractor regime.
+DISTRACTORS = {"green clock": ["red clock"], "leafblower": ["green spray bottle"], "boxes": ["cardboard box"]}
 STAND_HEIGHT = 0.6       # m, top of the bench under the leafblower
 
 SURFACE_SPACING = 0.08   # m between Gaussians on large surfaces at density 1
@@ -292,6 +295,8 @@ class _RoomBuilder:
             targets=targets,
             start_regions={k: v.copy() for k, v in START_REGIONS.items()},
             name=f"room-seed{self.seed}",
+            absent_queries=list(ABSENT_QUERIES),
+            distractors={k: list(v) for k, v in DISTRACTORS.items()},
         )
 
 

@@ -23,6 +23,12 @@ class UnknownQueryError(ValueError):
     exit_code = 2
 
 
+def absent_query_clashes(queries, label_names, targets) -> list[str]:
+    """The `queries` that do name a label or a target (an absent query must name neither)."""
+    present = {n.lower() for n in label_names} | {t.query.lower() for t in targets}
+    return [q for q in queries if q.lower() in present]
+
+
 @dataclass
 class Target:
     """A target object the drone can be asked to fly to."""
@@ -47,6 +53,10 @@ class Scene:
     targets: list[Target]
     start_regions: dict[str, np.ndarray] = field(default_factory=dict)  # "seen"/"unseen" -> (2, 3) box
     name: str = "scene"
+    # Queries naming nothing in the scene ("red chair"): the `absent` regime asks for them.
+    absent_queries: list[str] = field(default_factory=list)
+    # target query -> labels of objects that resemble it ("green clock" -> ["red clock"]).
+    distractors: dict[str, list[str]] = field(default_factory=dict)
 
     @property
     def num_gaussians(self) -> int:
