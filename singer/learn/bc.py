@@ -165,6 +165,48 @@ def _command_output(model: SVNet, batch: dict[str, torch.Tensor], cache: FrozenV
     return model(batch["image"], batch["vision_state"], batch["command_state"], batch["history"], batch.get("centroid"))
 
 
+def _command_and_arrival(model: SVNet, batch: dict[str, torch.Tensor], cache: FrozenVisionCache | None = None):
+    if cache is not None:
+        return model.forward_with_arrival(None, batch["vision_state"], batch["command_state"], batch["history"],
+                                          batch.get("centroid"), vision_features=cache.features(batch))
+    if "image" not in batch:
+        raise ValueError("command training needs batches with images (stream load_images=True)")
+    return model.forward_with_arrival(batch["image"], batch["vision_state"], batch["command_state"], batch["history"],
+                                      batch.get("centroid"))
+
+
+def _arrival_bce(logit: torch.Tensor, batch: dict[str, torch.Tensor], reduction: str = "mean") -> torch.Tensor:
+    if "arrival" not in batch:
+        raise ValueError("this policy has an arrival output: its training batches need arrival labels "
+                         "(samples with an 'arrival' column, streams with load_arrival=True)")
+    return nn.functional.binary_cross_entropy_with_logits(logit.float(), batch["arrival"].float(), reduction=reduction)
+
+
+def evaluate_arrival_losses(model: SVNet, stream: Iterable[dict[str, torch.Tensor]], cache: FrozenVisionCache | None = None,
+                            precision: str = "fp32", arrival_weight: float = 1.0) -> dict:
+    """{val_loss: command MSE + arrival_weight * arrival BCE, val_command_loss, val_arrival_loss}
+    over the stream (per element / per row), eval mode, under `precision`."""
+    precision = resolve_precision(precision, _device_of(model))
+    was_training = model.training
+    model.eval()
+    device = _device_of(model)
+    squared, elements, bce, rows = 0.0, 0, 0.0, 0
+    with torch.no_grad():
+        for batch in stream:
+            batch = _to(batch, device, precision)
+            with _autocast(precision, device):
+                out, logit = _command_and_arrival(model, batch, cache)
+            squared += float(nn.functional.mse_loss(out.float(), batch["target"].float(), reduction="sum"))
+            elements += batch["target"].numel()
+            bce += float(_arrival_bce(logit, batch, reduction="sum"))
+            rows += logit.shape[0]
+    model.train(was_training)
+    if rows == 0:
+        raise ValueError("validation stream yielded no rows (empty validation split?)")
+    command, arrival = squared / elements, bce / rows
+    return {"val_loss": command + arrival_weight * arrival, "val_command_loss": command, "val_arrival_loss": arrival}
+
+
 def _device_of(model: nn.Module) -> torch.device:
     return next(model.parameters()).device
 
@@ -246,8 +288,12 @@ def _fit_best_epoch(
             if count == 0:
                 raise ValueError("training stream yielded no batches (empty training split?)")
             val = validation_loss(val_stream_factory(epoch))
+            extra = {}
+            if isinstance(val, dict):  # the total plus its parts, logged beside it
+                extra = {k: float(v) for k, v in val.items() if k != "val_loss"}
+                val = float(val["val_loss"])
             _check_finite(torch.tensor(val), phase, epoch, "validation")
-            row = {"phase": phase, "epoch": epoch, "train_loss": total / count, "val_loss": val}
+            row = {"phase": phase, "epoch": epoch, "train_loss": total / count, "val_loss": val, **extra}
             curves.append(row)
             if progress is not None:
                 progress(dict(row))
@@ -303,6 +349,7 @@ def train_command(
     device: str | torch.device = "cpu",
     precision: str = "fp32",
     vision_cache: FrozenVisionCache | None = None,
+    arrival_weight: float = 1.0,
 ) -> tuple[dict[str, torch.Tensor], list[dict]]:
     """MSE to the expert command with Adam over the vision and command parts (the history net
     is never updated here: it is frozen first). With freeze_vision the vision encoder is
@@ -314,9 +361,16 @@ def train_command(
     sample_id for the whole call (see FrozenVisionCache): a DAgger retrain of 10 epochs then
     costs about one vision pass. Sample ids must be unique across the streams' rows.
     The model is moved to `device`; the returned state dict is on the CPU. `precision`: one
-    of PRECISIONS (see the module docstring); the model is left in the default layout."""
+    of PRECISIONS (see the module docstring); the model is left in the default layout.
+
+    A model with an arrival output (config.arrival) also learns it: the loss is the command
+    MSE plus `arrival_weight` times the binary cross-entropy of the arrival logit against
+    the batches' `arrival` labels (streams with load_arrival=True). Validation rows then log
+    val_command_loss and val_arrival_loss beside their sum, val_loss, which picks the epoch."""
     if epochs < 1:
         raise ValueError(f"epochs must be >= 1, got {epochs}")
+    if not (math.isfinite(arrival_weight) and arrival_weight >= 0):
+        raise ValueError(f"arrival_weight must be a finite number >= 0, got {arrival_weight!r}")
     device = torch.device(device)
     precision = resolve_precision(precision, device)
     model.to(device)
@@ -336,15 +390,26 @@ def train_command(
     if not params:
         raise ValueError("nothing to train: every part of the model is frozen")
 
+    with_arrival = model.arrival is not None
+
     def training_loss(batch: dict[str, torch.Tensor]) -> tuple[torch.Tensor, int]:
+        if with_arrival:
+            out, logit = _command_and_arrival(model, batch, cache)
+            loss = nn.functional.mse_loss(out, batch["target"]) + arrival_weight * _arrival_bce(logit, batch)
+            return loss, batch["target"].shape[0]
         out = _command_output(model, batch, cache)
         return nn.functional.mse_loss(out, batch["target"]), batch["target"].shape[0]
+
+    def validation_loss(stream):
+        if with_arrival:
+            return evaluate_arrival_losses(model, stream, cache, head_precision, arrival_weight)
+        return evaluate_command_loss(model, stream, cache, head_precision)
 
     _set_memory_format(model, True)
     try:
         best_state, curves = _fit_best_epoch(
             model, params, train_stream_factory, val_stream_factory, training_loss,
-            lambda stream: evaluate_command_loss(model, stream, cache, head_precision),
+            validation_loss,
             epochs=epochs, lr=lr, progress=progress, seed=seed, phase=phase, device=device, precision=head_precision)
     finally:
         _set_memory_format(model, False)

@@ -141,6 +141,7 @@ class ParquetSampleStream:
         shuffle_buffer: int = DEFAULT_SHUFFLE_BUFFER,
         load_images: bool = True,
         drop_last: bool = False,
+        load_arrival: bool = False,
     ) -> None:
         self.samples_paths = [Path(p) for p in samples_paths]
         self.heatmaps_paths = None if heatmaps_paths is None else [Path(p) for p in heatmaps_paths]
@@ -167,6 +168,7 @@ class ParquetSampleStream:
         self.shuffle_buffer = max(int(shuffle_buffer), self.batch_size)
         self.load_images = bool(load_images)
         self.drop_last = bool(drop_last)
+        self.load_arrival = bool(load_arrival)
         self.peak_buffered_rows = 0  # the largest number of rows held at once, over all iterations
         self._check_files()
 
@@ -175,6 +177,8 @@ class ParquetSampleStream:
         cols = list(SAMPLE_COLUMNS)
         if self.load_images and self.image_kind == "rgb":
             cols.append("rgb")
+        if self.load_arrival:
+            cols.append("arrival")  # the declared-arrival label (see singer.policy.arrival)
         return cols
 
     def _heatmap_columns(self) -> list[str]:
@@ -256,6 +260,8 @@ class ParquetSampleStream:
             }
             if self.load_images and self.image_kind == "rgb":
                 chunk["image"] = _binary_images(table.column("rgb"), (h, w, 3), "rgb")
+            if self.load_arrival:
+                chunk["arrival"] = table.column("arrival").to_numpy().astype(np.float32)
             if heat_readers is not None:
                 ht = heat_readers[fi].read(start, stop)
                 hid = ht.column("sample_id").to_numpy().astype(np.int64)
@@ -287,6 +293,8 @@ class ParquetSampleStream:
         }
         if "centroid" in rows:
             batch["centroid"] = torch.from_numpy(rows["centroid"].copy())
+        if "arrival" in rows:
+            batch["arrival"] = torch.from_numpy(rows["arrival"].copy())
         if "image" in rows:
             batch["image"] = images_to_tensor(rows["image"])
         return batch
@@ -294,8 +302,8 @@ class ParquetSampleStream:
     def __iter__(self) -> Iterator[dict[str, torch.Tensor]]:
         """Yields dicts: image (B, 3, H, W) float32 in [0, 1] (if load_images), vision_state
         (B, 5), command_state (B, 8), history (B, 75), centroid (B, 3) (if heatmaps given),
-        target (B, 4) expert command, mass_thrust (B, 2), plus state (B, 10), sample_id and
-        branch_id (B,) int64."""
+        target (B, 4) expert command, mass_thrust (B, 2), arrival (B,) float32 (if
+        load_arrival), plus state (B, 10), sample_id and branch_id (B,) int64."""
         rng = np.random.default_rng([self.seed, self.epoch]) if self.shuffle else None
         bs = self.batch_size
         buf: dict[str, np.ndarray] | None = None
@@ -330,7 +338,7 @@ class ParquetSampleStream:
 
 
 def training_streams(samples, heatmaps, *, image_kind, image_size, batch_size, seed, train_ids, val_ids,
-                     load_images=True, images_once=False):
+                     load_images=True, images_once=False, load_arrival=False):
     """Factories epoch -> batches for the train and validation splits.
 
     images_once: decode images in the first epoch only (the frozen-vision feature cache of
@@ -340,5 +348,6 @@ def training_streams(samples, heatmaps, *, image_kind, image_size, batch_size, s
         return lambda epoch: ParquetSampleStream(samples, heatmaps, image_kind=image_kind, image_size=image_size,
                                                  batch_size=batch_size, shuffle=shuffle, seed=seed, epoch=epoch,
                                                  filter_branch_ids=ids,
-                                                 load_images=load_images and (epoch == 1 or not images_once))
+                                                 load_images=load_images and (epoch == 1 or not images_once),
+                                                 load_arrival=load_arrival)
     return make(train_ids, True), make(val_ids, False)

@@ -28,8 +28,11 @@ class PolicyEpisodeLog:
     centroid: list = field(default_factory=list)        # (b, e, s, confidence)
     in_view: list = field(default_factory=list)
     head_features: list = field(default_factory=list)   # the command head's input, for IQL
+    arrival: list = field(default_factory=list)         # arrival probability per step (arrival policies)
     outcome: str = ""
     final_distance: float = float("nan")
+    declared: bool = False                              # the policy ended the episode itself
+    declared_step: int = -1
 
     # Per-step widths of the arrays every episode has, so one that ends before its first step
     # (a start inside an obstacle) still yields well-shaped, empty arrays.
@@ -39,7 +42,7 @@ class PolicyEpisodeLog:
     def arrays(self) -> dict[str, np.ndarray]:
         out = {}
         for name in ("times", "states", "true_states", "policy_cmds", "executed_cmds", "expert_cmds", "history",
-                     "rgb", "heatmap", "heatmap_turbo", "centroid", "in_view", "head_features"):
+                     "rgb", "heatmap", "heatmap_turbo", "centroid", "in_view", "head_features", "arrival"):
             values = getattr(self, name)
             if values:
                 out[name] = np.asarray(values)
@@ -75,7 +78,7 @@ def _render_rows(renderer, episodes, true_states: np.ndarray, rows: np.ndarray, 
 
 def fly_policy_batch(episodes, model, backend, queries, *, renderer=None, expert=None, references=None,
                      expert_params=None, expert_executes=None, keep_images=None, keep_features=None,
-                     timings: dict | None = None) -> list[PolicyEpisodeLog]:
+                     timings: dict | None = None, arrival_rule=None) -> list[PolicyEpisodeLog]:
     """Fly B episodes in lockstep: per control step one render call for the running drones,
     one heatmap call, one centroid-feature call and one SV-Net forward for the batch, then
     the MPC labels (one warm-started solve per labeled drone) and one compiled step of every
@@ -87,7 +90,10 @@ def fly_policy_batch(episodes, model, backend, queries, *, renderer=None, expert
     episode leaves the batch; the perception and policy forwards keep their shape (the row
     repeats its last frame), so no row's result depends on when the others end.
     `timings`, if given, accumulates seconds per part (render, heatmap, features, policy,
-    expert, step).
+    expert, step). `arrival_rule` (a `singer.policy.arrival.ArrivalRule`), for a policy with
+    an arrival output: a row whose probability stays above the threshold for the rule's
+    consecutive steps declares arrival, and its episode ends there (before that step's
+    command is flown).
     """
     import time
 
@@ -115,6 +121,13 @@ def fly_policy_batch(episodes, model, backend, queries, *, renderer=None, expert
     labeled = [expert is not None and ref is not None for ref in references]
 
     runtime = PolicyBatchRuntime(model, size)
+    declaration = None
+    if arrival_rule is not None:
+        from singer.policy.arrival import ArrivalDeclaration
+
+        if not runtime.has_arrival:
+            raise ValueError("arrival_rule given, but the policy has no arrival output (config.arrival=False)")
+        declaration = ArrivalDeclaration(arrival_rule, size)
     use_centroid = bool(runtime.config.centroid)
     show_heatmap = runtime.config.image_kind == "heatmap"
     logs = [PolicyEpisodeLog() for _ in range(size)]
@@ -151,6 +164,19 @@ def fly_policy_batch(episodes, model, backend, queries, *, renderer=None, expert
         spent["heatmap"] += t2 - t1
         spent["features"] += t3 - t2
         spent["policy"] += t4 - t3
+        if declaration is not None:
+            declared = set(declaration.update(runtime.last_arrival[rows], rows).tolist())
+            if declared:
+                for i in declared:
+                    episodes[i].declare_arrival()
+                    logs[i].declared, logs[i].declared_step = True, int(episodes[i].declared_step)
+                    active[i] = False
+                rows = np.array([i for i in rows if i not in declared], dtype=np.int64)
+                if rows.size == 0:
+                    break
+        if runtime.has_arrival:  # one entry per flown step, aligned with times
+            for i in rows:
+                logs[i].arrival.append(float(runtime.last_arrival[i]))
         executed_rows = np.empty((len(rows), commands.shape[1]))
         for k, i in enumerate(rows):
             log = logs[i]

@@ -44,15 +44,18 @@ def write_synthetic_dataset(
     row_group_size: int = 64,
     first_sample_id: int = 0,
     first_branch_id: int = 0,
+    arrival: bool = False,
 ) -> tuple[Path, Path]:
-    """Write samples.parquet and heatmaps.parquet under out_dir; returns their paths."""
+    """Write samples.parquet and heatmaps.parquet under out_dir; returns their paths.
+    arrival: add an `arrival` label column, 1 where the blob is large (the target close)."""
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
     w, h = image_size
     rng = np.random.default_rng(seed)
     cols: dict[str, list] = {k: [] for k in ("sample_id", "branch_id", "rep", "step", "t_s", "state", "history",
                                               "expert_cmd", "mass_factor", "thrust_factor", "rgb",
-                                              "heatmap", "heatmap_turbo", "bearing", "elevation", "size")}
+                                              "heatmap", "heatmap_turbo", "bearing", "elevation", "size",
+                                              "arrival")}
     samples_path, heatmaps_path = out_dir / "samples.parquet", out_dir / "heatmaps.parquet"
     writers: list[pq.ParquetWriter] = []
 
@@ -60,7 +63,7 @@ def write_synthetic_dataset(
         # Written a row group at a time so that writing a large set does not hold it in memory.
         if not cols["sample_id"]:
             return
-        samples, heatmaps = _tables(cols)
+        samples, heatmaps = _tables(cols, arrival)
         if not writers:
             writers.append(pq.ParquetWriter(samples_path, samples.schema, compression="zstd"))
             writers.append(pq.ParquetWriter(heatmaps_path, heatmaps.schema, compression="zstd"))
@@ -108,6 +111,7 @@ def write_synthetic_dataset(
             cols["bearing"].append(bearing[k])
             cols["elevation"].append(elevation[k])
             cols["size"].append(size[k])
+            cols["arrival"].append(float(size[k] > 0.125))
             sid += 1
             if len(cols["sample_id"]) >= row_group_size:
                 flush()
@@ -119,8 +123,9 @@ def write_synthetic_dataset(
     return samples_path, heatmaps_path
 
 
-def _tables(cols: dict[str, list]) -> tuple[pa.Table, pa.Table]:
+def _tables(cols: dict[str, list], arrival: bool = False) -> tuple[pa.Table, pa.Table]:
     n = len(cols["sample_id"])
+    extra = {"arrival": pa.array(cols["arrival"], pa.float32())} if arrival else {}
     samples = pa.table({
         "sample_id": pa.array(cols["sample_id"], pa.int64()),
         "branch_id": pa.array(cols["branch_id"], pa.int32()),
@@ -135,6 +140,7 @@ def _tables(cols: dict[str, list]) -> tuple[pa.Table, pa.Table]:
         "mass_factor": pa.array(cols["mass_factor"], pa.float32()),
         "thrust_factor": pa.array(cols["thrust_factor"], pa.float32()),
         "rgb": pa.array(cols["rgb"], pa.binary()),
+        **extra,
     })
     heatmaps = pa.table({
         "sample_id": pa.array(cols["sample_id"], pa.int64()),

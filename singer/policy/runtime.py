@@ -139,6 +139,12 @@ class PolicyBatchRuntime:
         self._reset_t: list[float | None] = [None] * self.size
         self._started = [False] * self.size
         self._history_rows = np.zeros((self.size, HISTORY_DIM), np.float32)
+        # The arrival probabilities of the last act() (B,), for policies with that output.
+        self.last_arrival: np.ndarray | None = None
+
+    @property
+    def has_arrival(self) -> bool:
+        return self.model.arrival is not None
 
     def reset(self, row: int, state, t: float = 0.0) -> None:
         self._histories[row].reset(state, t)
@@ -197,6 +203,9 @@ class PolicyBatchRuntime:
                 tensor(command_state_from(states)), tensor(self._history_rows),
                 tensor(centroids) if self.config.centroid else None)
             out = self.model.command(features)
+            if self.model.arrival is not None:
+                logit = self.model.arrival(features).squeeze(-1)
+                self.last_arrival = torch.sigmoid(logit.double()).to("cpu").numpy()
         out = out.to("cpu").double().numpy()
         live = np.asarray(active, bool)
         if not np.all(np.isfinite(out[live])):

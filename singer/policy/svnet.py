@@ -61,6 +61,8 @@ class SVNetConfig:
     vision_hidden: tuple[int, ...] = (512, 256, 128)
     command_hidden: tuple[int, ...] = (100, 100)
     squeezenet_dropout: float = 0.5              # SqueezeNet's own classifier dropout
+    arrival: bool = False                        # an arrival logit beside the command (declared arrival)
+    arrival_hidden: int = 64
 
     def __post_init__(self) -> None:
         self.image_size = tuple(int(v) for v in self.image_size)
@@ -73,6 +75,11 @@ class SVNetConfig:
             raise ValueError(f"image_kind must be one of {IMAGE_KINDS}, got {self.image_kind!r}")
         if not isinstance(self.centroid, bool):
             raise ValueError(f"centroid must be a bool, got {self.centroid!r}")
+        if not isinstance(self.arrival, bool):
+            raise ValueError(f"arrival must be a bool, got {self.arrival!r}")
+        self.arrival_hidden = int(self.arrival_hidden)
+        if self.arrival_hidden < 1:
+            raise ValueError(f"arrival_hidden must be >= 1, got {self.arrival_hidden}")
         if not 0.0 <= self.dropout < 1.0 or not 0.0 <= self.squeezenet_dropout < 1.0:
             raise ValueError(f"dropout must be in [0, 1): {self.dropout}, {self.squeezenet_dropout}")
         if not self.vision_hidden or not self.command_hidden or self.history_latent < 1:
@@ -83,7 +90,11 @@ class SVNetConfig:
         return len(COMMAND_STATE_INDEX) + self.history_latent + self.vision_hidden[-1] + (CENTROID_DIM if self.centroid else 0)
 
     def to_dict(self) -> dict:
-        return {k: (list(v) if isinstance(v, tuple) else v) for k, v in dataclasses.asdict(self).items()}
+        d = {k: (list(v) if isinstance(v, tuple) else v) for k, v in dataclasses.asdict(self).items()}
+        if not self.arrival:
+            # The paper's policies are written as before the arrival output existed.
+            d.pop("arrival"), d.pop("arrival_hidden")
+        return d
 
     @classmethod
     def from_dict(cls, d: dict) -> "SVNetConfig":
@@ -154,6 +165,9 @@ class SVNet(nn.Module):
         nn.init.zeros_(out.bias)
         with torch.no_grad():
             out.bias[0] = HOVER_THRUST  # start from hover rather than free fall
+        # Declared arrival: a logit from the command head's input, trained beside the command.
+        self.arrival = (_mlp([cfg.command_input_dim, cfg.arrival_hidden, 1], cfg.dropout, final_activation=False)
+                        if cfg.arrival else None)
         self._frozen: set[str] = set()
 
     @property
@@ -241,3 +255,11 @@ class SVNet(nn.Module):
 
     def forward(self, image, vision_state, command_state, history, centroid=None, vision_features=None) -> torch.Tensor:
         return self.command(self.command_features(image, vision_state, command_state, history, centroid, vision_features))
+
+    def forward_with_arrival(self, image, vision_state, command_state, history, centroid=None,
+                             vision_features=None) -> tuple[torch.Tensor, torch.Tensor]:
+        """(command (B, 4), arrival logit (B,)) from one pass of the shared features."""
+        if self.arrival is None:
+            raise ValueError("this policy has no arrival output (config.arrival=False)")
+        features = self.command_features(image, vision_state, command_state, history, centroid, vision_features)
+        return self.command(features), self.arrival(features).squeeze(-1)

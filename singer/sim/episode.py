@@ -241,6 +241,8 @@ class Episode:
 
         self.step_count = 0
         self.done = False
+        self.declared = False             # ended by the policy's own arrival declaration
+        self.declared_step: int | None = None
         self._outcome: str | None = None
         self._settled = 0
         self._unseen = 0
@@ -364,6 +366,18 @@ class Episode:
     def _finish(self, outcome: str):
         self.done = True
         self._outcome = outcome
+
+    def declare_arrival(self) -> bool:
+        """The policy says it is there: the episode ends now, judged as at its time limit
+        (success when inside the success distance with the target in view). Returns whether
+        the declaration was at the target. `declared` / `declared_step` record it."""
+        if self.done:
+            raise RuntimeError("declare_arrival on an episode that has ended")
+        at_target = bool(self._in_view[-1]) and self._distances[-1] <= self.success_distance
+        self.declared = True
+        self.declared_step = self.step_count
+        self._finish(self._final_outcome(at_target, bool(self._in_view[-1])))
+        return at_target
 
     @property
     def outcome(self) -> str | None:

@@ -125,3 +125,33 @@ def test_a_row_that_starts_in_collision_ends_at_once_with_empty_logs(world):
     assert logs[0].outcome == "collision"
     assert empty["times"].shape == (0,) and empty["true_states"].shape == (0, 10) and empty["in_view"].dtype == bool
     assert len(logs[1].times) == 5
+
+
+def _arrival_model(bias: float):
+    torch.manual_seed(1)
+    model = SVNet(SVNetConfig(image_size=(WIDTH, HEIGHT), arrival=True)).eval()
+    with torch.no_grad():
+        for p in model.arrival.parameters():
+            p.zero_()
+        model.arrival[-1].bias.fill_(bias)  # a constant arrival probability sigmoid(bias)
+    return model
+
+
+def test_an_arrival_declaration_ends_the_episode_after_k_steps(world):
+    from singer.policy.arrival import ArrivalRule
+
+    scene, _, _, renderer, backend, _ = world
+    rule = ArrivalRule(threshold=0.5, consecutive=4)
+    sure, never = _arrival_model(3.0), _arrival_model(-3.0)
+    ep = _episode(world, 0, max_steps=25)
+    log = fly_policy_batch([ep], sure, backend, [ep.target.query], renderer=renderer, arrival_rule=rule)[0]
+    # Declared on the 4th look: three commands flown, the fourth never.
+    assert log.declared and log.declared_step == 3 and ep.declared and ep.done
+    assert len(log.times) == 3 and len(log.arrival) == 3
+    assert log.outcome in ("success", "timeout", "out_of_sight")
+    ep2 = _episode(world, 0, max_steps=25)
+    log2 = fly_policy_batch([ep2], never, backend, [ep2.target.query], renderer=renderer, arrival_rule=rule)[0]
+    assert not log2.declared and len(log2.times) == 25
+    assert np.allclose(log2.arrival, 1 / (1 + np.exp(3.0)))
+    with pytest.raises(ValueError, match="no arrival output"):
+        fly_policy_batch([_episode(world, 1)], world[5], backend, ["green clock"], renderer=renderer, arrival_rule=rule)

@@ -89,3 +89,32 @@ def test_empty_split_is_named(data):
     with pytest.raises(ValueError, match="validation"):
         train_history_net(model, factory(train, False, False), factory([10_000], False, False), epochs=1)
     assert peak_rss_mb() > 10
+
+
+def test_the_arrival_output_learns_its_label_beside_the_command(tmp_path):
+    """A policy with an arrival output trains on command MSE + weight * BCE; the curves log
+    both parts, and the learned logit separates arrival samples from the rest."""
+    from singer.learn.bc import evaluate_arrival_losses, train_command
+    from singer.learn.data import ParquetSampleStream
+    from singer.learn.synthetic import write_synthetic_dataset
+    from singer.policy.svnet import SVNet, SVNetConfig
+
+    samples, heatmaps = write_synthetic_dataset(tmp_path, n_branches=4, steps_per_branch=24, image_size=(32, 24), arrival=True)
+
+    def stream(epoch, shuffle=True):
+        return ParquetSampleStream([samples], [heatmaps], image_size=(32, 24), batch_size=32, shuffle=shuffle,
+                                   seed=0, epoch=epoch, load_arrival=True)
+
+    torch.manual_seed(0)
+    model = SVNet(SVNetConfig(image_size=(32, 24), arrival=True))
+    model.freeze_history()
+    before = evaluate_arrival_losses(model, stream(0, False))
+    _, curves = train_command(model, stream, lambda e: stream(e, False), epochs=60, lr=1e-2, arrival_weight=1.0,
+                              freeze_vision=True)
+    after = evaluate_arrival_losses(model, stream(0, False))
+    assert {"val_command_loss", "val_arrival_loss"} <= set(curves[-1])
+    assert after["val_arrival_loss"] < 0.7 * before["val_arrival_loss"]
+    assert curves[-1]["val_loss"] == pytest.approx(curves[-1]["val_command_loss"] + curves[-1]["val_arrival_loss"])
+    plain = ParquetSampleStream([samples], [heatmaps], image_size=(32, 24), batch_size=32)
+    with pytest.raises(ValueError, match="arrival labels"):
+        train_command(model, lambda e: plain, lambda e: plain, epochs=1)

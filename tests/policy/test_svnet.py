@@ -78,3 +78,24 @@ def test_state_split():
     s = torch.arange(10.0)[None]
     assert vision_state_from(s).tolist() == [[2, 6, 7, 8, 9]]
     assert command_state_from(s).tolist() == [[2, 3, 4, 5, 6, 7, 8, 9]]
+
+
+def test_arrival_output_is_optional_and_shares_the_command_features():
+    import torch as _torch
+
+    from singer.policy.svnet import SVNet as _SVNet, SVNetConfig as _Config
+
+    plain = _Config(image_size=(64, 36))
+    assert "arrival" not in plain.to_dict()  # the paper's policies are written as before
+    assert _SVNet(plain).arrival is None
+    cfg = _Config(image_size=(64, 36), arrival=True)
+    assert _Config.from_dict(cfg.to_dict()) == cfg
+    _torch.manual_seed(0)
+    model = _SVNet(cfg).eval()
+    b = 3
+    args = (_torch.rand(b, 3, 36, 64), _torch.rand(b, 5), _torch.rand(b, 8), _torch.rand(b, 75), _torch.rand(b, 3))
+    with _torch.no_grad():
+        command, logit = model.forward_with_arrival(*args)
+        assert logit.shape == (b,) and _torch.equal(command, model(*args))
+    with pytest.raises(ValueError, match="no arrival output"):
+        _SVNet(plain).forward_with_arrival(*args)
