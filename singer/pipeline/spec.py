@@ -15,6 +15,9 @@ Shape (keys other than these are an error, so a typo never silently disables som
         outs: {name: file.name}     # outputs: name -> file name
         foreach:                    # optional variants: name -> {dotted.key: value} overrides
           small: {model.width: 8}   #   (Hydra override semantics: `+key` adds, groups work)
+          big:                      #   or {set: overrides, deps: [...]}: deps this variant
+            set: {model.width: 64}  #   alone adds to the stage's (an ablation that needs
+            deps: [extra.data]      #   one more input keeps the others' keys as they were)
         desc: free text             # optional
         publish: reports/latest     # optional: after every run that includes the stage, ran
                                     # or cached, copy its outputs into this project folder
@@ -233,11 +236,19 @@ def load_spec(project: Path, check_imports: bool = True) -> PipelineSpec:
             if not isinstance(foreach, dict) or not foreach:
                 raise _fail(base, "`foreach` must map variant names to override mappings")
             variants = {}
+            variant_deps: dict[str, list[str]] = {}
             for variant, overrides in foreach.items():
                 if not isinstance(variant, str) or not re.match(r"^[A-Za-z0-9_\-]+$", variant):
                     raise _fail(base, f"variant name {variant!r} must match [A-Za-z0-9_-]+")
                 if overrides is None:
                     overrides = {}
+                if isinstance(overrides, dict) and overrides and set(overrides) <= {"set", "deps"} and (
+                        "deps" in overrides or isinstance(overrides.get("set"), dict)):
+                    extra = overrides.get("deps") or []
+                    if not isinstance(extra, list) or not all(isinstance(x, str) for x in extra):
+                        raise _fail(f"{base}@{variant}", f"`deps` must be a list of 'stage.output' strings, got {extra!r}")
+                    variant_deps[variant] = list(extra)
+                    overrides = overrides.get("set") or {}
                 if not isinstance(overrides, dict) or not all(isinstance(k, str) for k in overrides):
                     raise _fail(f"{base}@{variant}", f"overrides must be a mapping of dotted keys, got {overrides!r}")
                 variants[variant] = overrides
@@ -259,7 +270,7 @@ def load_spec(project: Path, check_imports: bool = True) -> PipelineSpec:
         if check_imports:
             _check_run_target(project, base, run)
         definitions[base] = dict(run=run, code=code, params=params, files=files, deps=deps, outs=outs, variants=variants, desc=desc,
-                                 publish=publish)
+                                 publish=publish, variant_deps=variant_deps if variants is not None else {})
 
     # Pass 2: expand variants, resolve deps.
     bases: dict[str, list[str]] = {}
@@ -271,7 +282,7 @@ def load_spec(project: Path, check_imports: bool = True) -> PipelineSpec:
             variant = name.split("@", 1)[1] if "@" in name else None
             resolved: list[str] = []
             templates: dict[str, str] = {}
-            for template in d["deps"]:
+            for template in d["deps"] + (d["variant_deps"].get(variant, []) if variant else []):
                 dep = template.replace("${variant}", variant) if variant else template
                 for one in _expand_dep(name, dep, definitions, bases):
                     if one not in resolved:

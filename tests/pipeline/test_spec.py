@@ -111,3 +111,27 @@ def test_bad_pipeline_yaml_exits_2_from_the_cli(toy, singer):
     (toy / "pipeline.yaml").write_text(CASES["cycle"][0])
     proc = singer(toy, "run", check=2)
     assert "cycle" in proc.stderr
+
+
+def test_a_variant_may_add_deps_of_its_own(toy, run_statuses):
+    """{set: overrides, deps: [...]}: the extra input is that variant's alone, so a change to
+    it leaves the other variants cached."""
+    text = (toy / "pipeline.yaml").read_text().replace(
+        "      large: {model.width: 64}\n",
+        "      large:\n        set: {model.width: 64}\n        deps: [rounds.final]\n")
+    (toy / "pipeline.yaml").write_text(text)
+    spec = Project(toy).spec
+    assert "rounds.final" in spec.stages["train@large"].deps
+    assert "rounds.final" not in spec.stages["train@small"].deps
+    assert spec.stages["train@large"].overrides == {"model.width": 64}
+    run_statuses(toy, "train@small", "train@large")
+    again = run_statuses(toy, "train@small", "train@large", "rounds.count=2")
+    assert again["rounds"] == "ran" and again["train@large"] == "ran" and again["train@small"] == "cached"
+
+
+def test_a_variants_deps_must_be_a_list(toy):
+    text = (toy / "pipeline.yaml").read_text().replace(
+        "      large: {model.width: 64}\n", "      large: {set: {model.width: 64}, deps: rounds.final}\n")
+    (toy / "pipeline.yaml").write_text(text)
+    with pytest.raises(PipelineError, match="train@large.*deps"):
+        Project(toy)
