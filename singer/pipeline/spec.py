@@ -15,9 +15,10 @@ Shape (keys other than these are an error, so a typo never silently disables som
         outs: {name: file.name}     # outputs: name -> file name
         foreach:                    # optional variants: name -> {dotted.key: value} overrides
           small: {model.width: 8}   #   (Hydra override semantics: `+key` adds, groups work)
-          big:                      #   or {set: overrides, deps: [...]}: deps this variant
-            set: {model.width: 64}  #   alone adds to the stage's (an ablation that needs
-            deps: [extra.data]      #   one more input keeps the others' keys as they were)
+          big:                      #   or {set: overrides, deps: [...], params: [...]}: deps
+            set: {model.width: 64}  #   and params this variant alone adds to the stage's (an
+            deps: [extra.data]      #   ablation that needs one more input keeps the other
+            params: [extra]         #   variants' keys as they were)
         desc: free text             # optional
         publish: reports/latest     # optional: after every run that includes the stage, ran
                                     # or cached, copy its outputs into this project folder
@@ -237,17 +238,20 @@ def load_spec(project: Path, check_imports: bool = True) -> PipelineSpec:
                 raise _fail(base, "`foreach` must map variant names to override mappings")
             variants = {}
             variant_deps: dict[str, list[str]] = {}
+            variant_params: dict[str, list[str]] = {}
             for variant, overrides in foreach.items():
                 if not isinstance(variant, str) or not re.match(r"^[A-Za-z0-9_\-]+$", variant):
                     raise _fail(base, f"variant name {variant!r} must match [A-Za-z0-9_-]+")
                 if overrides is None:
                     overrides = {}
-                if isinstance(overrides, dict) and overrides and set(overrides) <= {"set", "deps"} and (
-                        "deps" in overrides or isinstance(overrides.get("set"), dict)):
-                    extra = overrides.get("deps") or []
-                    if not isinstance(extra, list) or not all(isinstance(x, str) for x in extra):
-                        raise _fail(f"{base}@{variant}", f"`deps` must be a list of 'stage.output' strings, got {extra!r}")
-                    variant_deps[variant] = list(extra)
+                if isinstance(overrides, dict) and overrides and set(overrides) <= {"set", "deps", "params"} and (
+                        "deps" in overrides or "params" in overrides or isinstance(overrides.get("set"), dict)):
+                    for key, what in (("deps", "'stage.output'"), ("params", "dotted config")):
+                        extra = overrides.get(key) or []
+                        if not isinstance(extra, list) or not all(isinstance(x, str) for x in extra):
+                            raise _fail(f"{base}@{variant}", f"`{key}` must be a list of {what} strings, got {extra!r}")
+                    variant_deps[variant] = list(overrides.get("deps") or [])
+                    variant_params[variant] = list(overrides.get("params") or [])
                     overrides = overrides.get("set") or {}
                 if not isinstance(overrides, dict) or not all(isinstance(k, str) for k in overrides):
                     raise _fail(f"{base}@{variant}", f"overrides must be a mapping of dotted keys, got {overrides!r}")
@@ -270,7 +274,8 @@ def load_spec(project: Path, check_imports: bool = True) -> PipelineSpec:
         if check_imports:
             _check_run_target(project, base, run)
         definitions[base] = dict(run=run, code=code, params=params, files=files, deps=deps, outs=outs, variants=variants, desc=desc,
-                                 publish=publish, variant_deps=variant_deps if variants is not None else {})
+                                 publish=publish, variant_deps=variant_deps if variants is not None else {},
+                                 variant_params=variant_params if variants is not None else {})
 
     # Pass 2: expand variants, resolve deps.
     bases: dict[str, list[str]] = {}
@@ -294,7 +299,8 @@ def load_spec(project: Path, check_imports: bool = True) -> PipelineSpec:
                 variant=variant,
                 run=d["run"],
                 code=d["code"],
-                params=d["params"],
+                params=d["params"] + [p for p in (d["variant_params"].get(variant, []) if variant else [])
+                                      if p not in d["params"]],
                 files=d["files"],
                 deps=resolved,
                 dep_templates=templates,

@@ -135,3 +135,16 @@ def test_a_variants_deps_must_be_a_list(toy):
     (toy / "pipeline.yaml").write_text(text)
     with pytest.raises(PipelineError, match="train@large.*deps"):
         Project(toy)
+
+
+def test_a_variant_may_add_params_of_its_own(toy, run_statuses):
+    text = (toy / "pipeline.yaml").read_text().replace(
+        "      large: {model.width: 64}\n",
+        "      large:\n        set: {model.width: 64}\n        params: [evaluate]\n")
+    (toy / "pipeline.yaml").write_text(text)
+    spec = Project(toy).spec
+    assert spec.stages["train@large"].params == ["model", "evaluate"]
+    assert spec.stages["train@small"].params == ["model"]
+    run_statuses(toy, "train@small", "train@large")
+    again = run_statuses(toy, "train@small", "train@large", "evaluate.threshold=0.9")
+    assert again["train@large"] == "ran" and again["train@small"] == "cached"
