@@ -66,6 +66,21 @@ augment:
 policy:
   image_kind: heatmap        # heatmap (turbo, as SINGER) | rgb
   centroid: true
+  arrival: false             # an arrival output beside the command (declared arrival); dagger@verify sets it
+
+verify:                      # beyond the paper: search when the target is out of sight, declared arrival
+  search:                    # the expert's convention while the target is not in view
+    yaw_rate_rps: 0.6        # turn rate (about 10 s a full turn), holding position and altitude
+    direction: 1             # +1 counter-clockwise seen from above, -1 clockwise
+    confirm_frames: 3        # steps in a row with the target in view before it plans and flies
+  demos_per_object: 12       # search demonstrations per object (the search stage): starts with the target out of view
+  arrival_weight: 1.0        # weight of the arrival BCE beside the command MSE (bc@verify, dagger@verify)
+  threshold: 0.5             # arrival probability that counts as "I am there"
+  consecutive: 5             # steps in a row above it before the policy's episode ends
+  search_rollouts_per_round: 8  # dagger@verify: rollouts per round from search starts, besides the branch rollouts
+  search_per_object: 30      # evaluate: `search` regime starts per object
+  distractor_per_object: 10  # evaluate: `distractor` regime starts per object (facing a look-alike)
+  absent_per_query: 10       # evaluate: `absent` regime flights per query naming nothing in the scene
 
 bc:
   epochs: 150

@@ -130,6 +130,31 @@ class Policy:
 
     image_kind: Literal["heatmap", "rgb"] = field()  # singer.policy.svnet.IMAGE_KINDS
     centroid: bool = field()
+    arrival: bool = field()  # an arrival output (declared arrival)
+
+
+@dataclass
+class Search:
+    """`verify.search`: the expert's convention while the target is out of view."""
+
+    yaw_rate_rps: float = field(metadata={"gt": 0.0, "le": 5.0})  # singer.sim.frames.RATE_BOUND
+    direction: Literal[1, -1] = field()
+    confirm_frames: int = _ge(1)
+
+
+@dataclass
+class Verify:
+    """`verify`: search, declared arrival and the regimes that test them (dagger@verify)."""
+
+    search: Search = field()
+    demos_per_object: int = _ge(1)
+    arrival_weight: float = _ge(0.0)
+    threshold: float = field(metadata={"gt": 0.0, "lt": 1.0})
+    consecutive: int = _ge(1)
+    search_rollouts_per_round: int = _ge(0)
+    search_per_object: int = _ge(0)
+    distractor_per_object: int = _ge(0)
+    absent_per_query: int = _ge(0)
 
 
 @dataclass
@@ -262,6 +287,7 @@ class Config:
     expert: Expert = field()
     augment: Augment = field()
     policy: Policy = field()
+    verify: Verify = field()
     bc: BC = field()
     dagger: Dagger = field()
     failures: Failures = field()

@@ -18,6 +18,7 @@ from stages.common import SampleRows, chunks, load_expert, load_field, load_rend
 
 def augment_rollout(job: dict) -> dict:
     from singer.expert.reference import Reference
+    from singer.policy.arrival import arrival_labels
     from singer.policy.history import history_features
     from singer.sim.camera import Camera
     from singer.sim.dynamics import QuadParams
@@ -54,10 +55,14 @@ def augment_rollout(job: dict) -> dict:
     times = np.asarray(times)
     states = np.asarray(states)
     commands = np.asarray(commands)
+    log = episode.log()
+    # Declared-arrival labels of the visited states (the dagger@verify policy learns them).
+    arrival = arrival_labels(log.states[:len(times)], episode.centroid, log.in_view[:len(times)],
+                             episode.success_distance, episode.settle_speed)
     # Previous command at step k is commands[k-1]: history_features reads it that way.
     history = np.stack([history_features(times, states, commands, k) for k in range(len(times))])
     return {"states": states.astype(np.float32), "commands": commands.astype(np.float32),
-            "times": times, "history": history.astype(np.float32), "images": np.stack(images),
+            "times": times, "history": history.astype(np.float32), "images": np.stack(images), "arrival": arrival,
             "mass_factor": mass_factor, "thrust_factor": thrust_factor, "outcome": episode.outcome,
             "collided": episode.outcome == "collision", "failures": int(expert.failures)}
 
@@ -66,7 +71,7 @@ def _augment_batch(ctx, out_dir, batch):
     results = ctx.map(augment_rollout, batch, desc="augment rollouts")
     payload, meta = {}, []
     for i, res in enumerate(results):
-        for key in ("states", "commands", "times", "history", "images"):
+        for key in ("states", "commands", "times", "history", "images", "arrival"):
             payload[f"{i}_{key}"] = res[key]
         meta.append({k: res[k] for k in ("mass_factor", "thrust_factor", "outcome", "collided", "failures")})
     np.savez(out_dir / "arrays.npz", **payload)
@@ -101,7 +106,7 @@ def run(ctx):
                                  target_id=job["target_id"], times=z[f"{i}_times"], states=z[f"{i}_states"],
                                  history=z[f"{i}_history"], expert_cmd=z[f"{i}_commands"],
                                  mass_factor=m["mass_factor"], thrust_factor=m["thrust_factor"],
-                                 images=z[f"{i}_images"])
+                                 images=z[f"{i}_images"], arrival=z[f"{i}_arrival"])
     n = rows.write(ctx.output("samples"))
     ctx.summary.update(rollouts=len(jobs), samples=n, outcomes=outcomes, mpc_solve_failures=failures,
                        image_size=[width, height])

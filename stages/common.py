@@ -83,10 +83,14 @@ class SampleRows:
         self.columns = {k: [] for k in ("sample_id", "branch_id", "rep", "step", "t_s", "query", "target_id",
                                         "mass_factor", "thrust_factor", "rgb")}
         self.arrays = {k: [] for k in ("state", "history", "expert_cmd")}
+        self.arrival: list[np.ndarray] = []
 
     def add_rollout(self, *, branch_id: int, rep: int, query: str, target_id: int, times, states, history,
-                    expert_cmd, mass_factor: float, thrust_factor: float, images) -> list[int]:
+                    expert_cmd, mass_factor: float, thrust_factor: float, images, arrival) -> list[int]:
+        """`arrival`: the declared-arrival label per row (`singer.policy.arrival.arrival_labels`)."""
         n = len(times)
+        if len(arrival) != n:
+            raise ValueError(f"{len(arrival)} arrival labels for {n} rows")
         ids = list(range(self.next_id, self.next_id + n))
         self.next_id += n
         c = self.columns
@@ -103,6 +107,7 @@ class SampleRows:
         self.arrays["state"].append(np.asarray(states))
         self.arrays["history"].append(np.asarray(history))
         self.arrays["expert_cmd"].append(np.asarray(expert_cmd))
+        self.arrival.append(np.asarray(arrival, dtype=np.float32))
         return ids
 
     def write(self, path: Path) -> int:
@@ -113,7 +118,26 @@ class SampleRows:
             out[name] = pa.array(out[name], pa.float32())
         for name, parts in self.arrays.items():
             out[name] = np.concatenate(parts).astype(np.float32)
+        out["arrival"] = pa.array(np.concatenate(self.arrival) if self.arrival else np.zeros(0, np.float32), pa.float32())
         return write_table(path, out)
+
+
+def heatmap_rows(backend, renderer, rgb: np.ndarray, states: np.ndarray, queries: list[str]):
+    """Heatmaps (raw uint8, turbo uint8) and features (B, 4) of a batch, grouped per query."""
+    from singer.perception.colormap import turbo
+    from singer.perception.features import centroid_features_batch
+
+    n = len(rgb)
+    maps = np.zeros(rgb.shape[:3], np.float32)
+    for query in sorted(set(queries)):
+        idx = np.array([i for i in range(n) if queries[i] == query])
+        weights = None
+        if backend.needs_label_weights:
+            weights = np.stack([renderer.render_state(states[i]).label_weights for i in idx])
+        maps[idx] = backend.heatmaps(rgb[idx], weights, query)
+    feats = centroid_features_batch(maps)
+    raw = np.clip(np.round(maps * 255.0), 0, 255).astype(np.uint8)
+    return raw, turbo(maps), feats
 
 
 class HeatmapRows:

@@ -37,7 +37,7 @@ def write_round_data(out_dir, results: list[dict], jobs: list[dict], first_id: i
                                   query=job.query, target_id=job.target_id, times=res["times"],
                                   states=res["states"], history=res["history"], expert_cmd=res["expert_cmds"],
                                   mass_factor=res["mass_factor"], thrust_factor=res["thrust_factor"],
-                                  images=res["rgb"])
+                                  images=res["rgb"], arrival=res["arrival_label"])
         heatmaps.add(ids, res["heatmap"], res["heatmap_turbo"], res["centroid"])
     samples.write(out_dir / "samples.parquet")
     heatmaps.write(out_dir / "heatmaps.parquet")

@@ -9,25 +9,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from stages.common import HeatmapRows, fixed_list, load_heatmap_backend, load_renderer, perception_paths
-
-
-def heatmap_rows(backend, renderer, rgb: np.ndarray, states: np.ndarray, queries: list[str]):
-    """Heatmaps (raw uint8, turbo uint8) and features (B, 4) of a batch, grouped per query."""
-    from singer.perception.colormap import turbo
-    from singer.perception.features import centroid_features_batch
-
-    n = len(rgb)
-    maps = np.zeros(rgb.shape[:3], np.float32)
-    for query in sorted(set(queries)):
-        idx = np.array([i for i in range(n) if queries[i] == query])
-        weights = None
-        if backend.needs_label_weights:
-            weights = np.stack([renderer.render_state(states[i]).label_weights for i in idx])
-        maps[idx] = backend.heatmaps(rgb[idx], weights, query)
-    feats = centroid_features_batch(maps)
-    raw = np.clip(np.round(maps * 255.0), 0, 255).astype(np.uint8)
-    return raw, turbo(maps), feats
+from stages.common import HeatmapRows, fixed_list, heatmap_rows, load_heatmap_backend, load_renderer, perception_paths
 
 
 def run(ctx):

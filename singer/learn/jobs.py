@@ -203,11 +203,18 @@ def _fly_group(jobs: list[PolicyJob]) -> list[dict]:
                             references=references, expert_params=plants, expert_executes=executes,
                             keep_images=[job.keep_images for job in jobs],
                             keep_features=[job.keep_features for job in jobs])
+    from singer.policy.arrival import arrival_labels
+
     out = []
-    for log, (mass_factor, thrust_factor) in zip(logs, factors):
+    for log, episode, (mass_factor, thrust_factor) in zip(logs, episodes, factors):
         arrays = log.arrays()
         arrays.update(outcome=log.outcome, final_distance=log.final_distance, mass_factor=mass_factor,
-                      thrust_factor=thrust_factor)
+                      thrust_factor=thrust_factor, declared=log.declared, declared_step=log.declared_step,
+                      first_in_view_s=log.first_in_view_s, ever_at_target=log.ever_at_target,
+                      path_length_m=log.path_length_m,
+                      # What the expert's label would be at every visited state (dagger@verify learns it).
+                      arrival_label=arrival_labels(arrays["true_states"], episode.centroid, arrays["state_in_view"],
+                                                   episode.success_distance, episode.settle_speed))
         out.append(arrays)
     return out
 

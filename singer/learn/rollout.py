@@ -29,6 +29,10 @@ class PolicyEpisodeLog:
     in_view: list = field(default_factory=list)
     head_features: list = field(default_factory=list)   # the command head's input, for IQL
     arrival: list = field(default_factory=list)         # arrival probability per step (arrival policies)
+    state_in_view: list = field(default_factory=list)   # target in view at each state a command was chosen in
+    first_in_view_s: float = float("nan")               # s until the target was first in view (nan: never)
+    ever_at_target: bool = False                        # in view inside the success distance at some state
+    path_length_m: float = 0.0                          # flown path (true positions, the end included)
     outcome: str = ""
     final_distance: float = float("nan")
     declared: bool = False                              # the policy ended the episode itself
@@ -37,17 +41,18 @@ class PolicyEpisodeLog:
     # Per-step widths of the arrays every episode has, so one that ends before its first step
     # (a start inside an obstacle) still yields well-shaped, empty arrays.
     _ALWAYS = {"times": (), "states": (10,), "true_states": (10,), "policy_cmds": (4,), "executed_cmds": (4,),
-               "history": (75,), "centroid": (4,), "in_view": ()}
+               "history": (75,), "centroid": (4,), "in_view": (), "state_in_view": ()}
 
     def arrays(self) -> dict[str, np.ndarray]:
         out = {}
         for name in ("times", "states", "true_states", "policy_cmds", "executed_cmds", "expert_cmds", "history",
-                     "rgb", "heatmap", "heatmap_turbo", "centroid", "in_view", "head_features", "arrival"):
+                     "rgb", "heatmap", "heatmap_turbo", "centroid", "in_view", "head_features", "arrival",
+                     "state_in_view"):
             values = getattr(self, name)
             if values:
                 out[name] = np.asarray(values)
             elif name in self._ALWAYS:
-                out[name] = np.zeros((0, *self._ALWAYS[name]), bool if name == "in_view" else np.float64)
+                out[name] = np.zeros((0, *self._ALWAYS[name]), bool if "in_view" in name else np.float64)
         return out
 
 
@@ -220,4 +225,10 @@ def fly_policy_batch(episodes, model, backend, queries, *, renderer=None, expert
     for log, ep in zip(logs, episodes):
         log.outcome = ep.outcome
         log.final_distance = float(ep.final_distance)
+        flown = ep.log()
+        log.state_in_view = flown.in_view[:len(log.times)].tolist()
+        seen = np.flatnonzero(flown.in_view)
+        log.first_in_view_s = float(flown.times[seen[0]]) if seen.size else float("nan")
+        log.ever_at_target = bool(np.any(flown.in_view & (flown.distances <= ep.success_distance)))
+        log.path_length_m = float(np.linalg.norm(np.diff(flown.states[:, :3], axis=0), axis=1).sum())
     return logs
