@@ -35,10 +35,22 @@ stages:
     deps: [scene.ply, scene.meta, scene.field, augment.samples, perception_train.weights, perception_train.config, perception_train.embeddings]
     outs: {heatmaps: heatmaps.parquet}
 
+  search:
+    run: stages.search:run
+    params: [verify.search, verify.demos_per_object, expert, sim, camera, perception]
+    files: [perception.clipseg.path]  # CLIPSeg weights folder, when perception=clipseg
+    deps: [scene.ply, scene.meta, scene.field, expert.trajectories,
+           perception_train.weights, perception_train.config, perception_train.embeddings]
+    outs: {samples: samples.parquet, heatmaps: heatmaps.parquet, searches: searches.parquet}
+
   bc:
     foreach:
       plain: {policy.centroid: false}
       centroid: {policy.centroid: true}
+      verify:                 # beyond the paper: centroid + arrival output + the search demonstrations
+        set: {policy.centroid: true, policy.arrival: true}
+        deps: [search.samples, search.heatmaps]
+        params: [verify.arrival_weight]
     run: stages.bc:run
     params: [bc, policy, camera]
     deps: [augment.samples, heatmaps.heatmaps]
@@ -48,6 +60,10 @@ stages:
     foreach:
       plain: {policy.centroid: false}
       centroid: {policy.centroid: true}
+      verify:                 # beyond the paper: + search rollouts, search-convention labels, declared arrival
+        set: {policy.centroid: true, policy.arrival: true}
+        deps: [search.samples, search.heatmaps, search.searches]
+        params: [verify]
     run: stages.dagger:run
     params: [dagger, policy, camera, sim, rollout, augment, expert.mpc, perception]
     files: [perception.clipseg.path]  # CLIPSeg weights folder, when perception=clipseg

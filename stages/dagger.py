@@ -10,6 +10,11 @@ The vision encoder is frozen in every round, so a sample's vision features are c
 the BC data's in a sub-step of their own, each round's new samples in that round's sub-step
 (fixed batches over the sample's own table, so they are a pure function of weights and data),
 and every retrain preloads them instead of decoding and encoding all images again.
+
+The verify variant (a policy with an arrival output) also aggregates the search stage's
+demonstrations, flies `verify.search_rollouts_per_round` extra rollouts per round (and as
+many validation flights) from search starts, labels every visited state with the search
+convention, learns the arrival label, and ends its flights when the policy declares arrival.
 """
 
 from __future__ import annotations
@@ -19,7 +24,7 @@ import shutil
 
 
 from singer.learn.data import training_streams
-from singer.learn.jobs import references_by_branch, rollout_jobs
+from singer.learn.jobs import references_by_branch, rollout_jobs, search_rollout_jobs
 from stages.common import HeatmapRows, SampleRows, write_table
 from stages.flights import fly, job_base
 
@@ -60,10 +65,30 @@ def run(ctx):
     base_samples = [ctx.input("augment.samples")]
     base_heatmaps = [ctx.input("heatmaps.heatmaps")]
     policy = {"weights": str(ctx.input(f"bc@{ctx.variant}.weights")), "config": str(ctx.input(f"bc@{ctx.variant}.config"))}
+    verify = bool(ctx.cfg.policy.arrival)
+    rules, searches, search_count, arrival_weight = {}, {}, 0, {}
+    if verify:
+        from singer.learn.branches import search_references
+
+        v = ctx.cfg.verify
+        rules = {"search_rule": (float(v.search.yaw_rate_rps), int(v.search.direction), int(v.search.confirm_frames)),
+                 "arrival_rule": (float(v.threshold), int(v.consecutive))}
+        searches = search_references(ctx.input("search.searches"))
+        search_count = int(v.search_rollouts_per_round)
+        arrival_weight = {"arrival_weight": float(v.arrival_weight)}
+        base_samples.append(ctx.input("search.samples"))
+        base_heatmaps.append(ctx.input("search.heatmaps"))
+
+    def round_jobs(base, count, tag, round_index, label, **fields):
+        jobs = rollout_jobs(base, refs, count, tag, ctx.seed, round_index, label=label, **rules, **fields)
+        if search_count:
+            jobs += search_rollout_jobs(base, searches, search_count, f"{tag}-search", ctx.seed, round_index,
+                                        label=label, **rules, **fields)
+        return jobs
 
     def validate(policy_paths, round_index):
         base = job_base(ctx, perception, policy_paths["weights"], policy_paths["config"])
-        jobs = rollout_jobs(base, refs, int(cfg.val_rollouts), "dagger-val", ctx.seed, 0, label=False)
+        jobs = round_jobs(base, int(cfg.val_rollouts), "dagger-val", 0, label=False)
         return outcome_rates(fly(ctx, jobs, f"round {round_index} validation"))
 
     precision = resolve_precision(str(cfg.precision))
@@ -83,7 +108,7 @@ def run(ctx):
     success0, collision0 = json.loads((val0 / "val.json").read_text())
     import pyarrow.parquet as pq
 
-    base_rows = pq.ParquetFile(base_samples[0]).metadata.num_rows
+    base_rows = sum(pq.ParquetFile(p).metadata.num_rows for p in base_samples)
     rounds = [{"round": 0, "samples": base_rows, "val_success": success0, "val_collision": collision0,
                "train_loss": float("nan"), "val_loss": float("nan"), "weights": policy}]
     data_dirs = []
@@ -92,10 +117,9 @@ def run(ctx):
 
         def compute(out, r=r, prev=prev, data_dirs=tuple(data_dirs), feature_files=tuple(feature_files)):
             base = job_base(ctx, perception, prev["weights"]["weights"], prev["weights"]["config"])
-            jobs = rollout_jobs(base, refs, int(cfg.rollouts_per_round), "dagger", ctx.seed, r, label=True,
-                                beta=float(cfg.beta))
+            jobs = round_jobs(base, int(cfg.rollouts_per_round), "dagger", r, label=True, beta=float(cfg.beta))
             results = fly(ctx, jobs, f"round {r} rollouts")
-            first_id = prev["samples"] + 10**9 * r  # ids stay unique across rounds
+            first_id = prev["samples"] + 10**9 * r  # ids stay unique across rounds (and beside the search demos')
             added = write_round_data(out, results, jobs, first_id)
             samples = base_samples + [d / "samples.parquet" for d in data_dirs] + [out / "samples.parquet"]
             heatmaps = base_heatmaps + [d / "heatmaps.parquet" for d in data_dirs] + [out / "heatmaps.parquet"]
@@ -108,9 +132,9 @@ def run(ctx):
             train_ids, val_ids = split_branches(read_branch_ids(base_samples), 0.15, ctx.seed)
             train, val = training_streams(samples, heatmaps, image_kind=model.config.image_kind, image_size=image_size,
                                  batch_size=64, seed=ctx.seed + r, train_ids=train_ids, val_ids=val_ids,
-                                 load_images=False)
+                                 load_images=False, load_arrival=verify)
             _, curves = retrain_command_head(model, train, val, epochs=int(cfg.epochs), lr=float(cfg.lr), seed=ctx.seed + r,
-                                             precision=precision, vision_cache=cache)
+                                             precision=precision, vision_cache=cache, **arrival_weight)
             save_policy(model, out / "policy.safetensors", out / "policy.json",
                         {"stage": "dagger", "variant": ctx.variant or "", "round": r, "precision": precision})
             success, collision = validate({"weights": str(out / "policy.safetensors"), "config": str(out / "policy.json")}, r)

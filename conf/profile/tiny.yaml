@@ -12,3 +12,4 @@ iql: {steps_full: 100, steps_head: 50, batch_size: 64}
 evaluate: {seen_per_object: 1, unseen_per_object: 1, mcap_episodes: 2}
 perception: {train: {frames: 120, epochs: 2}}
 sim: {max_time_s: 12.0}
+verify: {demos_per_object: 1, search_rollouts_per_round: 1, search_per_object: 1, distractor_per_object: 1, absent_per_query: 1}

@@ -78,9 +78,11 @@ class SearchPhase:
         self.rule = rule
         self.reset()
 
-    def reset(self) -> None:
+    def reset(self, in_view_at_start: bool = False, t: float = 0.0) -> None:
+        """A flight that starts with the target in view is confirmed at once: its expert
+        never searches (the paper's branch starts, whose demonstrations track from step 0)."""
         self._streak = 0
-        self.confirmed_at: float | None = None
+        self.confirmed_at: float | None = float(t) if in_view_at_start else None
 
     @property
     def searching(self) -> bool:
@@ -117,6 +119,13 @@ class SearchingExpert:
     def reset(self) -> None:
         self.mpc.reset()
         self.phase.reset()
+
+    def start(self, state, in_view: bool, t: float = 0.0) -> None:
+        """Begin a flight: one that starts with the target in view does not search (as the
+        rollout labels: `singer.learn.rollout.fly_policy_batch` with a search rule)."""
+        self.phase.reset(in_view, t)
+        if not self.phase.searching and self.goal_reference is None:
+            self.goal_reference = self._plan(np.asarray(state, dtype=np.float64))
 
     @property
     def searching(self) -> bool:
@@ -162,15 +171,20 @@ class SearchFlight:
     searching: np.ndarray   # (T,) bool: the command was the search rule's
     confirmed_at: float | None
     outcome: str
+    images: list            # the onboard frame (uint8 H x W x 3) at each commanded state, if rendered
 
 
 def fly_searching_expert(episode, expert: SearchingExpert, params=None) -> SearchFlight:
     """Fly `episode` to its end with `expert` (reset first); the phase of every command."""
     expert.reset()
-    commands, searching = [], []
-    view = episode.target_in_view(episode.observe().true_state)
+    commands, searching, images = [], [], []
+    first = episode.observe()
+    view = episode.target_in_view(first.true_state)
+    expert.start(first.state, view, first.t)
     while not episode.done:
         obs = episode.observe()
+        if obs.frame is not None:
+            images.append(obs.frame.rgb_uint8())
         u = expert.command(obs.state, obs.t, view, params)
         searching.append(expert.searching)
         commands.append(u)
@@ -178,4 +192,4 @@ def fly_searching_expert(episode, expert: SearchingExpert, params=None) -> Searc
     log = episode.log()
     return SearchFlight(states=log.states, commands=np.asarray(commands).reshape(-1, frames.INPUT_DIM),
                         times=log.times, in_view=log.in_view, searching=np.asarray(searching, dtype=bool),
-                        confirmed_at=expert.phase.confirmed_at, outcome=episode.outcome)
+                        confirmed_at=expert.phase.confirmed_at, outcome=episode.outcome, images=images)

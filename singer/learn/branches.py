@@ -52,3 +52,21 @@ def interleaved_branches(refs: dict) -> list[int]:
         by_target.setdefault(refs[b][0], []).append(b)
     lists = [by_target[t] for t in sorted(by_target)]
     return [lst[k] for k in range(max(map(len, lists))) for lst in lists if k < len(lst)]
+
+
+def search_references(searches_path) -> dict:
+    """branch_id -> (target_id, query, Reference, start state (10,)) of the search stage's
+    demonstrations: where each started (target out of view) and the goal reference it flew
+    after confirming the target."""
+    import pyarrow.parquet as pq
+
+    from singer.expert.reference import Reference
+
+    out = {}
+    for row in pq.read_table(searches_path).to_pylist():
+        t = np.asarray(row["ref_t_s"], dtype=np.float64)
+        ref = Reference(t=t, x=np.asarray(row["ref_state"], dtype=np.float64).reshape(len(t), -1),
+                        u=np.asarray(row["ref_input"], dtype=np.float64).reshape(len(t), -1))
+        out[int(row["branch_id"])] = (int(row["target_id"]), str(row["query"]), ref,
+                                      np.asarray(row["start_state"], dtype=np.float64))
+    return out

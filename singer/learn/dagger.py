@@ -92,6 +92,7 @@ def retrain_command_head(
     device: str | torch.device = "cpu",
     precision: str = "fp32",
     vision_cache=None,
+    arrival_weight: float = 1.0,
 ) -> tuple[dict[str, torch.Tensor], list[dict]]:
     """One DAgger round's retrain on the aggregated data: vision encoder and history net
     frozen, only the command head learns (paper: 10 epochs, lr 2e-5). Curve rows carry
@@ -101,7 +102,7 @@ def retrain_command_head(
     return train_command(model, train_stream_factory, val_stream_factory, epochs=epochs, lr=lr,
                          freeze_vision=True, progress=progress, seed=seed, phase="dagger",
                          cache_frozen_vision=cache_frozen_vision, device=device, precision=precision,
-                         vision_cache=vision_cache)
+                         vision_cache=vision_cache, arrival_weight=arrival_weight)
 
 
 def write_vision_features(path, sample_ids: np.ndarray, features: np.ndarray) -> None:

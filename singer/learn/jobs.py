@@ -71,18 +71,22 @@ class PolicyJob:
     beta_identity: tuple | None = None
     keep_images: bool = False
     keep_features: bool = False
+    start: tuple | None = None           # a start state (10,) instead of the reference's first (search starts)
+    search_rule: tuple | None = None     # (yaw_rate, direction, confirm_frames): label with the search convention
+    arrival_rule: tuple | None = None    # (threshold, consecutive): the policy's declaration ends the episode
     extra: dict = field(default_factory=dict)  # the caller's bookkeeping, carried along
 
     @property
     def fleet_key(self) -> tuple:
-        """Jobs that may share a batch: one world, perception, policy, image size and expert."""
-        return (self.world, self.perception, self.policy, tuple(self.image_size), tuple(sorted(self.mpc.items())))
+        """Jobs that may share a batch: one world, perception, policy, image size, expert and rules."""
+        return (self.world, self.perception, self.policy, tuple(self.image_size), tuple(sorted(self.mpc.items())),
+                self.search_rule, self.arrival_rule)
 
 
 # ---- starts ----------------------------------------------------------------------------
 def start_state(job: PolicyJob) -> tuple[np.ndarray, float, float]:
     """The episode's start state and plant mass/thrust factors, from the job's identity."""
-    x0 = np.asarray(job.ref_x)[0]
+    x0 = np.asarray(job.ref_x)[0] if job.start is None else np.asarray(job.start, dtype=np.float64)
     if not job.perturb:
         return np.array(x0, dtype=np.float64), 1.0, 1.0
     rng = rng_for(*job.identity)
@@ -114,6 +118,24 @@ def rollout_jobs(base: dict, refs: dict, count: int, tag: str, seed: int, round_
         b = branches[(offset + i) % len(branches)]
         jobs.append(job_for(base, refs[b], b, (seed, tag, round_index, i), label=label, keep_images=label,
                             beta_identity=(seed, round_index, i), **fields))
+    return jobs
+
+
+def search_rollout_jobs(base: dict, searches: dict, count: int, tag: str, seed: int, round_index: int, label: bool,
+                        **fields) -> list[PolicyJob]:
+    """`count` rollouts from the search stage's starts (target out of view), interleaved
+    across objects and continuing round after round, each tracking its demo's goal
+    reference once confirmed. The start is the demo's own (not perturbed: a perturbation
+    could bring the target into view)."""
+    refs = {b: (tid, q, ref) for b, (tid, q, ref, _) in searches.items()}
+    order = interleaved_branches(refs)
+    offset = round_index * count
+    jobs = []
+    for i in range(count):
+        b = order[(offset + i) % len(order)]
+        jobs.append(job_for(base, refs[b], b, (seed, tag, round_index, i), label=label, keep_images=label,
+                            beta_identity=(seed, round_index, 10_000 + i), start=tuple(searches[b][3].tolist()),
+                            perturb=False, **fields))
     return jobs
 
 
@@ -185,6 +207,8 @@ def _fly_group(jobs: list[PolicyJob]) -> list[dict]:
         start, mass_factor, thrust_factor = start_state(job)
         sim = job.sim
         max_steps = int(min(sim["max_time_s"] * 20, max(len(ref) * 1.5, len(ref) + 40)))
+        if job.start is not None:  # a search start: the turn comes before the reference, so the whole time limit
+            max_steps = int(sim["max_time_s"] * 20)
         plant = QuadParams(mass_factor=mass_factor, thrust_factor=thrust_factor)
         episodes.append(Episode(scene, scene.targets[job.target_id], start, field=field, camera=renderer.camera,
                                 params=plant, max_steps=max_steps, rng=rng_for(*job.identity, "noise"),
@@ -199,10 +223,20 @@ def _fly_group(jobs: list[PolicyJob]) -> list[dict]:
     expert = None
     if any(job.label for job in jobs):
         expert = load_expert(int(first.mpc["horizon"]), str(first.mpc["solver"]))
+    search_rule = arrival_rule = None
+    if first.search_rule is not None:
+        from singer.expert.search import SearchRule
+
+        search_rule = SearchRule(*first.search_rule)
+    if first.arrival_rule is not None:
+        from singer.policy.arrival import ArrivalRule
+
+        arrival_rule = ArrivalRule(*first.arrival_rule)
     logs = fly_policy_batch(episodes, model, backend, [job.query for job in jobs], renderer=renderer, expert=expert,
                             references=references, expert_params=plants, expert_executes=executes,
                             keep_images=[job.keep_images for job in jobs],
-                            keep_features=[job.keep_features for job in jobs])
+                            keep_features=[job.keep_features for job in jobs],
+                            search_rule=search_rule, arrival_rule=arrival_rule)
     from singer.policy.arrival import arrival_labels
 
     out = []

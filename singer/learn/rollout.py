@@ -83,7 +83,7 @@ def _render_rows(renderer, episodes, true_states: np.ndarray, rows: np.ndarray, 
 
 def fly_policy_batch(episodes, model, backend, queries, *, renderer=None, expert=None, references=None,
                      expert_params=None, expert_executes=None, keep_images=None, keep_features=None,
-                     timings: dict | None = None, arrival_rule=None) -> list[PolicyEpisodeLog]:
+                     timings: dict | None = None, arrival_rule=None, search_rule=None) -> list[PolicyEpisodeLog]:
     """Fly B episodes in lockstep: per control step one render call for the running drones,
     one heatmap call, one centroid-feature call and one SV-Net forward for the batch, then
     the MPC labels (one warm-started solve per labeled drone) and one compiled step of every
@@ -98,7 +98,11 @@ def fly_policy_batch(episodes, model, backend, queries, *, renderer=None, expert
     expert, step). `arrival_rule` (a `singer.policy.arrival.ArrivalRule`), for a policy with
     an arrival output: a row whose probability stays above the threshold for the rule's
     consecutive steps declares arrival, and its episode ends there (before that step's
-    command is flown).
+    command is flown). `search_rule` (a `singer.expert.search.SearchRule`): labels follow the
+    search convention: while a row has not confirmed its target (in view for the rule's
+    frames in a row; a row that starts with it in view is confirmed at once) the label is the
+    hold-and-turn command, afterwards the expert tracks the row's reference with its clock
+    started at the confirmation.
     """
     import time
 
@@ -143,6 +147,13 @@ def fly_policy_batch(episodes, model, backend, queries, *, renderer=None, expert
     for i, o in enumerate(observations):
         runtime.reset(i, o.state, o.t)
     warm = [None] * size
+    phases = None
+    if search_rule is not None:
+        from singer.expert.search import SearchPhase, hold_and_turn_reference
+
+        phases = [SearchPhase(search_rule) for _ in range(size)]
+        for i, ep in enumerate(episodes):
+            phases[i].reset(bool(ep.log().in_view[-1]), float(ts[i]))
     active = np.array([not ep.done for ep in episodes])
     rgb = weights = None
     while active.any():
@@ -190,7 +201,14 @@ def fly_policy_batch(episodes, model, backend, queries, *, renderer=None, expert
             if labeled[i]:
                 t5 = clock()
                 expert.set_warm_state(warm[i])
-                u_expert = expert.command(states[i], references[i], float(ts[i]), params=expert_params[i])
+                if phases is not None and phases[i].searching:
+                    u_expert = expert.command(states[i], hold_and_turn_reference(states[i], search_rule), 0.0,
+                                              params=expert_params[i])
+                elif phases is not None:
+                    u_expert = expert.command(states[i], references[i], float(ts[i]) - phases[i].confirmed_at,
+                                              params=expert_params[i])
+                else:
+                    u_expert = expert.command(states[i], references[i], float(ts[i]), params=expert_params[i])
                 warm[i] = expert.warm_state()
                 spent["expert"] += clock() - t5
                 log.expert_cmds.append(u_expert)
@@ -216,6 +234,8 @@ def fly_policy_batch(episodes, model, backend, queries, *, renderer=None, expert
         infos = step_batch([episodes[i] for i in rows], executed_rows)
         for i, info in zip(rows, infos):
             logs[i].in_view.append(bool(info.target_in_view))
+            if phases is not None and phases[i].update(bool(info.target_in_view), float(info.t)):
+                warm[i] = None  # the turn's warm start does not fit the reference
             if info.done:
                 active[i] = False
             else:

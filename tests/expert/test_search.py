@@ -97,3 +97,17 @@ def test_phase_needs_consecutive_frames():
 def test_rule_rejects_bad_settings(bad):
     with pytest.raises(ValueError):
         SearchRule(**bad)
+
+
+def test_a_flight_that_starts_with_the_target_in_view_never_searches(world, mpc):
+    scene, field, camera = world
+    plan = rrt_planner(field, GOAL, CENTROID, seed=3, altitude_band=(1.0, 1.4), clearance=0.3, speed=1.0, hover_s=2.0)
+    expert = SearchingExpert(mpc, SearchRule(confirm_frames=3), plan=plan)
+    episode = Episode(scene, scene.targets[0], frames.hover_state(START, 0.0), field=field, camera=camera,
+                      max_steps=200)
+    flight = fly_searching_expert(episode, expert)
+    assert flight.confirmed_at == 0.0 and not flight.searching.any()
+    assert flight.outcome == "success"
+    phase = SearchPhase(SearchRule())
+    phase.reset(True, 1.5)
+    assert not phase.searching and phase.confirmed_at == 1.5
