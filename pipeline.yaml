@@ -91,23 +91,25 @@ stages:
 
   evaluate:
     run: stages.evaluate:run
-    params: [evaluate, sim, rollout, camera, perception, expert.mpc, augment]
+    params: [evaluate, sim, rollout, camera, perception, expert.mpc, augment, verify, expert.altitude_band_m,
+             expert.clearance_m]
     files: [perception.clipseg.path]  # CLIPSeg weights folder, when perception=clipseg
     deps: [scene.ply, scene.meta, scene.field, expert.trajectories, expert.launches,
            failures.hard, perception_train.weights, perception_train.config, perception_train.embeddings,
            bc@plain.weights, bc@plain.config, bc@centroid.weights, bc@centroid.config,
            dagger@plain.weights, dagger@plain.config, dagger@centroid.weights, dagger@centroid.config,
-           iql@full.weights, iql@full.config, iql@head.weights, iql@head.config]
+           iql@full.weights, iql@full.config, iql@head.weights, iql@head.config,
+           dagger@verify.weights, dagger@verify.config]
     outs: {episodes: episodes.parquet, mcap: eval.mcap}
 
   report:
     run: stages.report:run
     publish: reports/latest     # the engine copies the outputs here after every run, cached or not
-    params: [report, camera]
+    params: [report, camera, perception.eval_backend]
     deps: [evaluate.episodes, dagger@plain.rounds, dagger@centroid.rounds,
            bc@plain.curves, bc@centroid.curves, scene.ply, scene.meta, scene.field,
            heatmaps.heatmaps, augment.samples, perception_train.metrics,
            dagger@centroid.weights, iql@full.weights, iql@head.weights]
     outs: {report: report.md, outcomes: outcomes.png, dagger_curve: dagger_curve.png,
            trajectories: trajectories.png, heatmaps: heatmaps.png, failures: failures.png,
-           bc_loss: bc_loss.png}
+           bc_loss: bc_loss.png, search_tracks: search_tracks.png}

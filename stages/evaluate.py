@@ -6,10 +6,18 @@ Regimes: `seen` (rollouts from training branches, `seen_per_object` per object),
 identities the selection never flew: Table 3 without the selection bias).
 The best Table-1 policy is flown again with the privileged `similarity` heatmaps: the gap
 to its learned-heatmap score is the share of failure that perception causes.
+
+Beyond the paper, `dagger@verify` (declared arrival) flies the paper's seen and unseen
+regimes, ending a flight when it declares arrival, and it and `dagger@centroid` fly the
+verification regimes (`singer.learn.regimes`): `search` (target out of view at the start),
+`distractor` (facing a look-alike) and `absent` (queries naming nothing in the room). Every
+row records whether the policy declared, where it was, the path it flew, the expert's
+(RRT*) path length from its start, and when the target was first in view.
 """
 
 from __future__ import annotations
 
+import functools
 import json
 
 import numpy as np
@@ -17,16 +25,19 @@ import numpy as np
 from dataclasses import replace
 
 from singer.learn.jobs import job_for, references_by_branch
-from stages.common import load_scene, world_paths, write_table
+from stages.common import derive_seed, load_field, load_scene, rng_for, world_paths, write_table
 from stages.flights import fly, job_base
 
 TABLE1 = ["bc@plain", "dagger@plain", "bc@centroid", "dagger@centroid"]
 IQL = ["iql@full", "iql@head"]
+VERIFY = "dagger@verify"
+VERIFY_REGIMES = ("search", "distractor", "absent")
 
 
 def episode_jobs(base: dict, refs: dict, seen_per_object: int, launches: dict, hard: list, seed: int,
-                 regimes=("seen", "unseen", "hard"), queries=None, heldout_per_branch: int = 0) -> list:
+                 regimes=("seen", "unseen", "hard"), queries=None, heldout_per_branch: int = 0, **fields) -> list:
     jobs = []
+    _job = functools.partial(_regime_job, **fields)
     if "seen" in regimes:
         by_target: dict[int, list[int]] = {}
         for b, (tid, _, _) in sorted(refs["train"].items()):
@@ -50,8 +61,69 @@ def episode_jobs(base: dict, refs: dict, seen_per_object: int, launches: dict, h
     return [j for j in jobs if queries is None or j.query in queries]
 
 
-def _job(base, ref_entry, branch_id, regime, identity, **fields):
+def _regime_job(base, ref_entry, branch_id, regime, identity, **fields):
     return job_for(base, ref_entry, branch_id, identity, regime=regime, randomize_dynamics=False, **fields)
+
+
+def verification_jobs(base: dict, refs: dict, entries: list[dict], seed: int, **fields) -> list:
+    """Jobs of `verification_starts` entries: the entry's own start, unperturbed; the
+    branch's reference only fills the record (nothing is labelled in evaluation)."""
+    jobs = []
+    for e in entries:
+        tid, _, ref = refs[e["branch_id"]]
+        jobs.append(_regime_job(base, (e["target_id"], e["query"], ref), e["branch_id"], e["regime"],
+                                [seed, f"eval-{e['regime']}", e["query"], e["k"]], start=tuple(e["start"].tolist()),
+                                perturb=False, extra={"shortest_path_m": e["shortest_path_m"]}, **fields))
+    return jobs
+
+
+def verification_starts(ctx, scene, field, camera, first_branch: dict, queries) -> list[dict]:
+    """The verification regimes' starts: [{regime, target_id, query, branch_id, start, k}].
+    `first_branch`: target id -> a training branch id (its reference fills the job record)."""
+    from singer.learn.regimes import absent_queries, distractor_starts, free_starts, search_starts
+
+    v = ctx.cfg.verify
+    band = [float(x) for x in ctx.cfg.expert.altitude_band_m]
+    clearance = float(ctx.cfg.expert.clearance_m)
+    out = []
+    for ti, target in enumerate(scene.targets):
+        if ti not in first_branch or (queries is not None and target.query not in queries):
+            continue
+        for k, s in enumerate(search_starts(scene, field, camera, target, int(v.search_per_object),
+                                            rng_for(ctx.seed, "eval-search", target.query), altitude_band=band,
+                                            clearance=clearance)):
+            out.append({"regime": "search", "target_id": ti, "query": target.query, "start": s, "k": k})
+        for distractor in scene.distractors.get(target.query, [])[:1]:
+            for k, s in enumerate(distractor_starts(scene, field, camera, target, distractor, int(v.distractor_per_object),
+                                                    rng_for(ctx.seed, "eval-distractor", target.query),
+                                                    altitude_band=band, clearance=clearance)):
+                out.append({"regime": "distractor", "target_id": ti, "query": target.query, "start": s, "k": k})
+    targets = sorted(first_branch)
+    for qi, query in enumerate(absent_queries(scene)):
+        for k, s in enumerate(free_starts(scene, field, int(v.absent_per_query), rng_for(ctx.seed, "eval-absent", query),
+                                          altitude_band=band, clearance=clearance)):
+            # The episode measures against some real object; only whether the policy declares counts.
+            out.append({"regime": "absent", "target_id": targets[(qi + k) % len(targets)], "query": query,
+                        "start": s, "k": k})
+    for entry in out:
+        entry["branch_id"] = first_branch[entry["target_id"]]
+    return out
+
+
+def expert_path_lengths(field, starts_by_target: dict, goals: dict, seed: int, band, clearance: float) -> dict:
+    """(target id, start index) -> length (m) of the RRT* path the expert would fly from that
+    start to the target's goal (SPL's shortest path); nan where no path is found."""
+    from singer.expert.plan import plan_paths
+    from singer.report.verification import path_length
+
+    out = {}
+    for ti, starts in sorted(starts_by_target.items()):
+        positions = [np.clip(np.asarray(s)[:3], [-np.inf, -np.inf, band[0]], [np.inf, np.inf, band[1]]) for s in starts]
+        paths = plan_paths(field, positions, goals[ti], seed=derive_seed(seed, "eval-spl", ti) % (2**31),
+                           altitude_band=tuple(band), clearance=clearance)
+        for k, path in enumerate(paths):
+            out[(ti, k)] = float("nan") if path is None else path_length(path)
+    return out
 
 
 def run(ctx):
@@ -77,18 +149,50 @@ def run(ctx):
         queries = {scene.target(str(q)).query for q in cfg.queries}
     learned = str(ctx.cfg.perception.eval_backend)
 
+    # The verification regimes' starts, and the expert's RRT* path length from each (SPL).
+    scene = load_scene(paths["ply"], paths["meta"])
+    field = load_field(paths["field"])
+    from singer.sim.camera import Camera
+
+    first_branch: dict[int, int] = {}
+    for b, (tid, _, _) in sorted(refs["train"].items()):
+        first_branch.setdefault(tid, b)
+    entries = verification_starts(ctx, scene, field, Camera.scaled(int(ctx.cfg.camera.width), int(ctx.cfg.camera.height)),
+                                  first_branch, queries)
+    goals = {tid: refs["train"][b][2].x[-1, :3] for tid, b in first_branch.items()}
+    findable = [e for e in entries if e["regime"] != "absent"]
+    by_target: dict[int, list] = {}
+    for e in findable:
+        by_target.setdefault(e["target_id"], []).append(e)
+    lengths = expert_path_lengths(field, {t: [e["start"] for e in es] for t, es in by_target.items()}, goals, ctx.seed,
+                                  [float(x) for x in ctx.cfg.expert.altitude_band_m], float(ctx.cfg.expert.clearance_m))
+    for t, es in by_target.items():
+        for k, e in enumerate(es):
+            e["shortest_path_m"] = lengths[(t, k)]
+    for e in entries:
+        e.setdefault("shortest_path_m", float("nan"))
+    v = ctx.cfg.verify
+    arrival_rule = (float(v.threshold), int(v.consecutive))
+
     hard_regimes = ("hard", "hard_heldout")
     plan = [(name, learned, ("seen", "unseen", *hard_regimes) if name == "dagger@centroid" else ("seen", "unseen"))
             for name in TABLE1]
     plan += [(name, learned, ("unseen", *hard_regimes)) for name in IQL]
+    plan += [(VERIFY, learned, ("seen", "unseen"))]
     rows = {k: [] for k in ("policy", "regime", "perception", "query", "episode", "branch_id", "outcome", "success",
-                            "collision", "final_distance_m", "steps", "traj_pos_m")}
+                            "collision", "final_distance_m", "steps", "traj_pos_m", "declared", "declared_at_target",
+                            "ever_at_target", "path_length_m", "shortest_path_m", "first_in_view_s")}
     logged = []
 
-    def fly_policy(name, backend, regimes):
+    def fly_policy(name, backend, regimes, verification=()):
+        from singer.report.verification import path_length
+
         base = job_base(ctx, backend, ctx.input(f"{name}.weights"), ctx.input(f"{name}.config"))
+        fields = {"arrival_rule": arrival_rule} if name == VERIFY else {}
         jobs = episode_jobs(base, refs, int(cfg.seen_per_object), launches, hard, ctx.seed, regimes, queries,
-                            int(cfg.hard_heldout_per_branch))
+                            int(cfg.hard_heldout_per_branch), **fields)
+        jobs = [replace(job, extra={"shortest_path_m": path_length(np.asarray(job.ref_x)[:, :3])}) for job in jobs]
+        jobs += verification_jobs(base, refs["train"], list(verification), ctx.seed, **fields)
         jobs = [replace(job, keep_images=len(logged) + i < int(cfg.mcap_episodes) and name == "dagger@centroid")
                 for i, job in enumerate(jobs)]
         results = fly(ctx, jobs, f"evaluate {name} ({backend})", int(ctx.cfg.rollout.eval_batch_size))
@@ -105,12 +209,20 @@ def run(ctx):
             rows["final_distance_m"].append(float(res["final_distance"]))
             rows["steps"].append(len(res["times"]))
             rows["traj_pos_m"].append(np.asarray(res["true_states"])[:, :3].astype(np.float32).reshape(-1).tolist())
+            rows["declared"].append(bool(res["declared"]))
+            rows["declared_at_target"].append(bool(res["declared"]) and res["outcome"] == "success")
+            rows["ever_at_target"].append(bool(res["ever_at_target"]))
+            rows["path_length_m"].append(float(res["path_length_m"]))
+            rows["shortest_path_m"].append(float(job.extra["shortest_path_m"]))
+            rows["first_in_view_s"].append(float(res["first_in_view_s"]))
             if job.keep_images:
                 logged.append((name, backend, job, res))
         return results
 
     for name, backend, regimes in plan:
         fly_policy(name, backend, regimes)
+    for name in ("dagger@centroid", VERIFY):  # the verification regimes, on the same starts
+        fly_policy(name, learned, (), entries)
     # The best Table-1 policy on seen flights, again with the oracle heatmaps.
     success = {}
     for name in TABLE1:
@@ -138,4 +250,5 @@ def run(ctx):
                 log.step_info(topic + "/info", t, res["executed_cmds"][j], bearing=res["centroid"][j][0],
                               elevation=res["centroid"][j][1], size=res["centroid"][j][2],
                               confidence=res["centroid"][j][3])
-    ctx.summary.update(episodes=len(rows["policy"]), best_policy=best, seen_success=success)
+    ctx.summary.update(episodes=len(rows["policy"]), best_policy=best, seen_success=success,
+                       verification_starts={r: sum(e["regime"] == r for e in entries) for r in VERIFY_REGIMES})

@@ -86,7 +86,8 @@ def run(ctx):
     metrics = {**metrics, "precision": precision, "frames": n, "distractor_only_frames": int(distractor_only.sum()), "queries": queries,
                "distractor_labels": {q: [scene.label_names[d] for d in ds] for q, ds in zip(queries, distractors)}}
     save_segmenter(model, ctx.output("weights"), ctx.output("config"))
-    texts = list(scene.label_names) + [q for q in queries if q not in scene.label_names]
+    # The absent regime's queries too, so no worker loads the text model to embed them.
+    texts = list(scene.label_names) + [q for q in queries + list(scene.absent_queries) if q not in scene.label_names]
     save_embeddings(ctx.output("embeddings"), texts, encoder.embed(texts))
     ctx.output("metrics").write_text(json.dumps(metrics, sort_keys=True, indent=1))
     scalars = {k: v for k, v in metrics.items() if isinstance(v, (int, float)) and not isinstance(v, bool)}

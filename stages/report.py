@@ -14,6 +14,7 @@ import numpy as np
 from stages.common import load_field, load_scene, read_table, world_paths
 
 FIGURES = ("outcomes", "dagger_curve", "trajectories", "heatmaps", "failures", "bc_loss")
+VERIFY_FIGURES = ("search_tracks",)
 SOURCES = ("evaluate.episodes", "dagger@plain.rounds", "dagger@centroid.rounds", "bc@plain.curves",
            "bc@centroid.curves", "scene.ply", "heatmaps.heatmaps", "perception_train.metrics",
            "dagger@centroid.weights", "iql@full.weights", "iql@head.weights")
@@ -59,13 +60,17 @@ def run(ctx):
     from singer.report.figures import (plot_failure_examples, plot_heatmap_examples, plot_topdown_trajectories,
                                        sample_episodes, standard_figures)
     from singer.report.markdown import build_report
-    from singer.report.tables import load_episodes, outcome_breakdown, table1_seen
+    from singer.report.figures import plot_search_phases
+    from singer.report.tables import ALL_POLICIES, REGIMES, load_episodes, outcome_breakdown, table1_seen
+    from singer.report.verification import verification_markdown
 
     paths = world_paths(ctx)
     scene = load_scene(paths["ply"], paths["meta"])
     field = load_field(paths["field"])
     episode_table = read_table(ctx.input("evaluate.episodes"))
-    episodes = load_episodes(episode_table)  # validated rows for the tables; figures need the trajectories too
+    all_episodes = load_episodes(episode_table)  # validated rows for the tables; figures need the trajectories too
+    # The paper's tables and figures see the paper's policies and regimes only.
+    episodes = [r for r in all_episodes if r["policy"] in ALL_POLICIES and r["regime"] in REGIMES]
     rounds = pa.concat_tables([read_table(ctx.input(f"dagger@{v}.rounds")) for v in ("plain", "centroid")])
     curves = pa.concat_tables([read_table(ctx.input(f"bc@{v}.curves")) for v in ("plain", "centroid")])
     sources = {name: _hash_of(ctx, name) for name in SOURCES}
@@ -97,6 +102,18 @@ def run(ctx):
              f"{metrics.get('distractor_frames', 0)} distractor-only frames, miss rate {_fmt(metrics.get('miss_rate'))}."]
     text = build_report(episodes=episodes, rounds=rounds, curves=curves, sources=sources,
                         figures={name: ctx.output(name).name for name in FIGURES}, best_policy=best, notes=notes)
+    search = sample_episodes(episode_table, policy="dagger@verify", regime="search")
+    plot_search_phases(ctx.output("search_tracks"), occupancy=occ, extent=extent, targets=targets, episodes=search,
+                       title="dagger@verify from search starts (target out of view)")
+    text += ("\n## Beyond the paper: search and declared arrival\n\n"
+             "`dagger@verify` (centroid + an arrival output + search demonstrations) declares its own arrival; "
+             "`dagger@centroid` flies the same starts and is judged from outside. Declared success: declared inside "
+             "the success distance with the target in view; false arrival: declared anywhere else; missed arrival: "
+             "was there, never declared; SPL with the expert's RRT* path from the start as the shortest path. "
+             "Rates with Wilson 95 % intervals, means with normal 95 % intervals.\n\n"
+             + verification_markdown(episode_table.drop_columns(["traj_pos_m"]).to_pylist(),
+                                     perception=str(ctx.cfg.perception.eval_backend)) + f"\n\n![search tracks]({ctx.output('search_tracks').name})\n\n"
+             + "Sources: episodes " + sources["evaluate.episodes"][:12] + "\n")
     ctx.output("report").write_text(text)
     ctx.summary.update(best_policy=best, episodes=len(episodes))
 

@@ -119,3 +119,21 @@ def absent_queries(scene: Scene) -> list[str]:
     if clashing:
         raise RegimeError(f"absent_queries {clashing} name labels or targets of the scene")
     return queries
+
+
+def free_starts(scene: Scene, field, n: int, rng: np.random.Generator, *, region: str = "seen",
+                clearance: float = 0.45, altitude_band=None, max_draws: int = 4000) -> list[np.ndarray]:
+    """`n` hover states in `region` clear of obstacles, at a uniformly drawn yaw (the `absent`
+    regime: there is nothing to see from anywhere)."""
+    box = _region(scene, region, altitude_band)
+    starts: list[np.ndarray] = []
+    for _ in range(int(max_draws)):
+        if len(starts) == n:
+            break
+        p = rng.uniform(box[0], box[1])
+        yaw = rng.uniform(-np.pi, np.pi)
+        if float(field.clearance(p[None])[0]) >= clearance:
+            starts.append(frames.hover_state(p, yaw))
+    if len(starts) < n:
+        raise RegimeError(f"only {len(starts)} of {n} obstacle-free starts in region {region!r} after {max_draws} draws")
+    return starts

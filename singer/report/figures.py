@@ -467,3 +467,53 @@ __all__ = [
     "plot_topdown_trajectories", "sample_episodes", "save_figure", "standard_figures",
     "trajectory_xyz",
 ]
+
+
+PHASE_COLORS = {"searching": "#f9a825", "flying": "#1565c0", "declared": "#2e7d32", "false": "#c62828"}
+
+
+def plot_search_phases(path, *, occupancy, extent, episodes: Sequence[Mapping],
+                       targets: Mapping[str, Sequence[float]] | None = None, title: str | None = None,
+                       control_hz: float = 20.0) -> Path:
+    """Top-down tracks of the `search` regime coloured by phase: searching (before the
+    target was first in view), flying (after), and where the policy declared arrival (a
+    green dot at the target, a red cross elsewhere). Rows need traj_pos_m, first_in_view_s,
+    declared and declared_at_target."""
+    occ, ext = _check_occupancy(occupancy, extent)
+    tracks = [trajectory_xyz(e)[:, :2] for e in episodes]
+    view = view_limits(ext, targets, tracks)
+    with _default_style():
+        fig = _new_figure(6.4, 6.4 * (view[3] - view[2]) / (view[1] - view[0]) * 0.9 + 0.8)
+        ax = fig.add_subplot(1, 1, 1)
+        _draw_scene(ax, occ, ext, targets, paths=tracks)
+        searching, flying = [], []
+        declared = {"declared": [], "false": []}
+        for e, track in zip(episodes, tracks):
+            if len(track) == 0:
+                continue
+            first = e.get("first_in_view_s")
+            split = len(track) if first is None or not np.isfinite(first) else min(len(track), int(round(first * control_hz)) + 1)
+            if split > 1:
+                searching.append(track[:split])
+            if split < len(track):
+                flying.append(track[max(split - 1, 0):])
+            if e.get("declared"):
+                declared["declared" if e.get("declared_at_target") else "false"].append(track[-1])
+        for name, paths in (("searching", searching), ("flying", flying)):
+            if paths:
+                ax.add_collection(LineCollection(paths, colors=PHASE_COLORS[name], linewidths=1.0, alpha=0.85))
+        starts = np.array([t[0] for t in tracks if len(t)])
+        if len(starts):
+            ax.plot(starts[:, 0], starts[:, 1], "o", markersize=3, color="#424242")
+        for name, marker in (("declared", "o"), ("false", "x")):
+            if declared[name]:
+                pts = np.array(declared[name])
+                ax.plot(pts[:, 0], pts[:, 1], marker, markersize=6, color=PHASE_COLORS[name])
+        handles = [Patch(color=PHASE_COLORS["searching"], label=f"searching ({len(searching)})"),
+                   Patch(color=PHASE_COLORS["flying"], label=f"flying after first sight ({len(flying)})"),
+                   Patch(color=PHASE_COLORS["declared"], label=f"declared at the target ({len(declared['declared'])})"),
+                   Patch(color=PHASE_COLORS["false"], label=f"declared elsewhere ({len(declared['false'])})")]
+        ax.legend(handles=handles, fontsize=7, loc="upper right")
+        ax.set_title(title or "Search starts: tracks by phase", fontsize=10)
+        fig.tight_layout()
+        return save_figure(fig, path)

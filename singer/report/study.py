@@ -19,7 +19,7 @@ import numpy as np
 
 from singer.report.stats import compare, format_p, summarize_seeds
 
-REGIMES = ("seen", "unseen", "hard", "hard_heldout")
+REGIMES = ("seen", "unseen", "hard", "hard_heldout", "search", "distractor", "absent")
 
 
 def load_outcomes(path, perception: str) -> dict:

@@ -20,6 +20,8 @@ import pyarrow as pa
 
 OUTCOMES = ("success", "collision", "out_of_sight", "timeout")
 REGIMES = ("seen", "unseen", "hard", "hard_heldout")
+VERIFY_REGIMES = ("search", "distractor", "absent")  # beyond the paper: singer.learn.regimes
+VERIFY_POLICY = "dagger@verify"
 TABLE1_POLICIES = ("bc@plain", "dagger@plain", "bc@centroid", "dagger@centroid")
 IQL_POLICIES = ("iql@full", "iql@head")
 ALL_POLICIES = TABLE1_POLICIES + IQL_POLICIES
@@ -34,6 +36,7 @@ POLICY_LABELS = {
     "dagger@centroid": "Centroid DAgger",
     "iql@full": "IQL, full actor",
     "iql@head": "IQL, output layer only",
+    "dagger@verify": "Verify DAgger (search + declared arrival)",
 }
 
 # z for a two-sided 95% interval.
@@ -261,8 +264,8 @@ def load_episodes(episodes) -> list[dict]:
         where = f"episodes row {i} (policy {row['policy']!r}, regime {row['regime']!r})"
         if row["outcome"] not in OUTCOMES:
             raise ValueError(f"{where}: unknown outcome {row['outcome']!r}; expected one of {OUTCOMES}")
-        if row["regime"] not in REGIMES:
-            raise ValueError(f"{where}: unknown regime {row['regime']!r}; expected one of {REGIMES}")
+        if row["regime"] not in REGIMES + VERIFY_REGIMES:
+            raise ValueError(f"{where}: unknown regime {row['regime']!r}; expected one of {REGIMES + VERIFY_REGIMES}")
         if bool(row["success"]) != (row["outcome"] == "success"):
             raise ValueError(f"{where}: success={row['success']} disagrees with outcome {row['outcome']!r}")
         if bool(row["collision"]) != (row["outcome"] == "collision"):
@@ -482,7 +485,7 @@ def episode_counts(episodes) -> list[dict]:
         counts[key] = counts.get(key, 0) + 1
     order = {p: i for i, p in enumerate(ALL_POLICIES)}
     keys = sorted(counts, key=lambda k: (order.get(k[0], len(order)), k[0],
-                                         REGIMES.index(k[1]), k[2]))
+                                         (REGIMES + VERIFY_REGIMES).index(k[1]), k[2]))
     return [{"policy": k[0], "regime": k[1], "perception": k[2], "episodes": counts[k]}
             for k in keys]
 

@@ -89,3 +89,64 @@ def metrics_by_group(rows: Iterable[Mapping]) -> list[dict]:
     for row in rows:
         groups.setdefault((str(row["policy"]), str(row["regime"])), []).append(row)
     return [{"policy": p, "regime": r, **verification_metrics(g)} for (p, r), g in groups.items()]
+
+
+COMPARED = ("dagger@centroid", "dagger@verify")
+SHOWN_REGIMES = ("seen", "unseen", "search", "distractor", "absent")
+
+
+def _pct(rate: dict) -> str:
+    if rate["rate"] is None:
+        return "n/a"
+    return f"{100 * rate['rate']:.1f}% [{100 * rate['ci95_low']:.1f}, {100 * rate['ci95_high']:.1f}]"
+
+
+def _mean(m: dict, digits: int = 2) -> str:
+    if m["mean"] is None:
+        return "n/a"
+    return f"{m['mean']:.{digits}f} [{m['ci95_low']:.{digits}f}, {m['ci95_high']:.{digits}f}]"
+
+
+def verification_markdown(rows: Iterable[Mapping], perception: str | None = None) -> str:
+    """The report's section body: per (policy, regime) the outcome success judged from outside,
+    declared success, false and missed arrival, SPL, abstention and search time; then the
+    paired test of dagger@verify against dagger@centroid (same starts) on each regime."""
+    from singer.report.stats import compare
+
+    rows = [r for r in rows if str(r["policy"]) in COMPARED and str(r["regime"]) in SHOWN_REGIMES
+            and (perception is None or r.get("perception") == perception)]
+    if not rows:
+        return "No verification flights in this run."
+    lines = ["| Policy | Regime | Runs | Success (outside) | Declared success | False arrival | Missed arrival | "
+             "SPL | Correct abstention | First sight (s) |", "|---|---|---|---|---|---|---|---|---|---|"]
+    groups = {(g["policy"], g["regime"]): g for g in metrics_by_group(rows)}
+    for regime in SHOWN_REGIMES:
+        for policy in COMPARED:
+            g = groups.get((policy, regime))
+            if g is None:
+                continue
+            sel = [r for r in rows if r["policy"] == policy and r["regime"] == regime]
+            outside = Rate(sum(bool(r["success"]) for r in sel), len(sel)).to_dict()
+            declares = policy == "dagger@verify"
+            lines.append("| " + " | ".join([
+                f"`{policy}`", regime, str(g["episodes"]), _pct(outside),
+                _pct(g["declared_success"]) if declares else "n/a (no arrival output)",
+                _pct(g["false_arrival"]) if declares else "n/a",
+                _pct(g["missed_arrival"]) if declares else "n/a",
+                _mean(g["spl"]) if declares else "n/a",
+                _pct(g["correct_abstention"]) if declares and regime == "absent" else "n/a",
+                _mean(g["search_time_s"], 1)]) + " |")
+    tests = ["", "Paired on the same starts (exact McNemar on success judged from outside, the only "
+             "measure both policies have):", ""]
+    for regime in SHOWN_REGIMES:
+        if regime == "absent":
+            continue
+        a = {i: bool(r["success"]) for i, r in enumerate(r for r in rows if r["policy"] == "dagger@verify"
+                                                          and r["regime"] == regime)}
+        b = {i: bool(r["success"]) for i, r in enumerate(r for r in rows if r["policy"] == "dagger@centroid"
+                                                          and r["regime"] == regime)}
+        if not a or len(a) != len(b):
+            continue
+        v = compare("dagger@verify", "dagger@centroid", {0: a}, {0: b})
+        tests.append(f"- {regime}: {v.sentence()}")
+    return "\n".join(lines + tests)

@@ -4,7 +4,7 @@ in-view test (image, front of camera, line of sight) on the embedded room."""
 import numpy as np
 import pytest
 
-from singer.learn.regimes import (RegimeError, absent_queries, distractor_starts, object_target,
+from singer.learn.regimes import (RegimeError, absent_queries, distractor_starts, free_starts, object_target,
                                   search_starts)
 from singer.sim import frames
 from singer.sim.camera import Camera
@@ -57,6 +57,12 @@ def test_absent_queries_name_no_label(world):
     assert queries == ["red chair", "blue bicycle"]
     names = {n.lower() for n in scene.label_names}
     assert not names & {q.lower() for q in queries}
+
+
+def test_free_starts_keep_clear_of_obstacles(world):
+    scene, field, _ = world
+    starts = free_starts(scene, field, 5, np.random.default_rng(3), altitude_band=(1.0, 1.4))
+    assert len(starts) == 5 and all(field.clearance(s[None, :3])[0] >= 0.45 for s in starts)
 
 
 def test_regime_errors_are_bad_input(world):
