@@ -7,6 +7,7 @@ import subprocess
 import sys
 from pathlib import Path
 
+import pyarrow.parquet as pq
 import pytest
 import yaml
 
@@ -30,7 +31,9 @@ def pipeline_stages(project: Path) -> dict[str, set[str]]:
     for name, body in spec.items():
         for variant in variants[name] or [None]:
             producers = set()
-            for dep in body.get("deps", []):
+            entry = (body.get("foreach") or {}).get(variant) if variant and isinstance(body.get("foreach"), dict) else None
+            own = entry.get("deps", []) if isinstance(entry, dict) and "set" in entry else []  # a variant's own deps
+            for dep in body.get("deps", []) + own:
                 producer = dep.replace("__VARIANT__", variant or "").rsplit(".", 1)[0]
                 if producer.endswith("@*"):
                     producers |= {f"{producer[:-2]}@{v}" for v in variants[producer[:-2]]}
@@ -84,7 +87,8 @@ def test_every_stage_runs_and_writes_its_artifacts(tiny_run):
     project, results = tiny_run
     names = [r["stage"] for r in results]
     for stage in ("scene", "expert", "augment", "perception_train", "heatmaps", "bc@plain", "bc@centroid",
-                  "dagger@plain", "dagger@centroid", "failures", "iql@full", "iql@head", "evaluate", "report"):
+                  "dagger@plain", "dagger@centroid", "failures", "iql@full", "iql@head", "evaluate", "report",
+                  "search", "bc@verify", "dagger@verify"):
         assert stage in names
     assert [r["stage"] for r in results if r["status"] != "ran"] == []
     shown = json.loads(singer(project, "show", "evaluate", "--json").stdout)
@@ -113,11 +117,22 @@ def test_report_tables_hold_numbers_and_figures_are_drawn(tiny_run):
         for cell in (c for row in rows for c in row):
             for p, lo, hi in PERCENT_CI.findall(cell):
                 assert 0.0 <= float(lo) <= float(p) <= float(hi) <= 100.0, cell
-    # The episode counts add up to the rows of evaluate.episodes.
+    # The episode counts add up to the paper's rows of evaluate.episodes, and the verification
+    # table's runs to the rest (dagger@centroid and dagger@verify on the verification regimes,
+    # dagger@verify on seen and unseen).
+    from singer.report.tables import ALL_POLICIES, REGIMES
+
     counts = next(rows for header, rows in tables if header == ["Policy", "Regime", "Perception", "Episodes"])
-    shown = json.loads(singer(project, "show", "evaluate", "profile=tiny", "--json").stdout)
-    episodes = next(o for o in shown["outputs"] if o["name"] == "episodes")
-    assert sum(int(row[3]) for row in counts) == episodes["rows"] > 0
+    exported = project / "episodes-export.parquet"
+    singer(project, "export", "profile=tiny", "evaluate.episodes", str(exported), check=0)
+    rows = pq.read_table(exported, columns=["policy", "regime", "perception"]).to_pylist()
+    paper = [r for r in rows if r["policy"] in ALL_POLICIES and r["regime"] in REGIMES]
+    assert sum(int(row[3]) for row in counts) == len(paper) > 0
+    verification = next(rows for header, rows in tables if header[:3] == ["Policy", "Regime", "Runs"])
+    beyond = [r for r in rows if r["perception"] == "learned" and (r["policy"] == "dagger@verify" or r["regime"] not in REGIMES)]
+    assert sum(int(row[2]) for row in verification) == len(beyond) + sum(
+        r["policy"] == "dagger@centroid" and r["regime"] in ("seen", "unseen") and r["perception"] == "learned" for r in rows)
+    assert "## Beyond the paper: search and declared arrival" in report
 
     import matplotlib.image
 
@@ -170,11 +185,21 @@ def test_changing_bc_epochs_reruns_only_bc_and_what_depends_on_it(tiny_run):
     epochs = json.loads(singer(project, "show", "bc@plain", "profile=tiny", "--json").stdout)["summary"]["epochs"]
     statuses = {r["stage"]: r["status"]
                 for r in json.loads(singer(project, "run", "profile=tiny", f"bc.epochs={epochs + 1}", "--json").stdout)}
-    rerun = {"bc@plain", "bc@centroid", "dagger@plain", "dagger@centroid", "failures", "iql@full", "iql@head",
-             "evaluate", "report"}
+    rerun = {"bc@plain", "bc@centroid", "bc@verify", "dagger@plain", "dagger@centroid", "dagger@verify", "failures",
+             "iql@full", "iql@head", "evaluate", "report"}
     assert {s for s, v in statuses.items() if v == "ran"} <= rerun
-    assert {"bc@plain", "bc@centroid"} <= {s for s, v in statuses.items() if v == "ran"}
-    assert all(statuses[s] == "cached" for s in ("scene", "expert", "augment", "perception_train", "heatmaps"))
+    assert {"bc@plain", "bc@centroid", "bc@verify"} <= {s for s, v in statuses.items() if v == "ran"}
+    assert all(statuses[s] == "cached" for s in ("scene", "expert", "augment", "perception_train", "heatmaps", "search"))
+
+
+def test_an_arrival_weight_change_reruns_only_the_verify_variant(tiny_run):
+    """verify.arrival_weight is bc@verify's own param: bc@plain and bc@centroid stay cached."""
+    project, _ = tiny_run
+    statuses = {r["stage"]: r["status"] for r in json.loads(
+        singer(project, "run", "profile=tiny", "verify.arrival_weight=0.5", "--json").stdout)}
+    assert statuses["bc@verify"] == "ran" and statuses["dagger@verify"] == "ran"
+    assert all(statuses[s] == "cached" for s in ("bc@plain", "bc@centroid", "dagger@plain", "dagger@centroid",
+                                                 "search", "failures", "iql@full", "iql@head"))
 
 
 def test_a_two_seed_study_runs_end_to_end(tiny_run):

@@ -155,3 +155,37 @@ def test_an_arrival_declaration_ends_the_episode_after_k_steps(world):
     assert np.allclose(log2.arrival, 1 / (1 + np.exp(3.0)))
     with pytest.raises(ValueError, match="no arrival output"):
         fly_policy_batch([_episode(world, 1)], world[5], backend, ["green clock"], renderer=renderer, arrival_rule=rule)
+
+
+def test_search_convention_labels_turn_until_the_target_is_confirmed(world):
+    """With a search rule, a row that starts with its target behind it is labelled with the
+    hold-and-turn command (the rule's yaw rate, hover thrust) until the target has been in
+    view for confirm_frames steps, then with the reference-tracking command."""
+    from singer.expert.mpc import MPCExpert
+    from singer.expert.reference import Reference
+    from singer.expert.search import SearchRule
+
+    scene, field, camera, renderer, backend, model = world
+    target = scene.target("green clock")
+    region = np.asarray(scene.start_regions["seen"], dtype=np.float64)
+    position = region.mean(axis=0)
+    away = float(np.arctan2(*(position - np.asarray(target.centroid))[1::-1]))  # facing away from the target
+    episode = Episode(scene, target, frames.hover_state(position, away), field=field, camera=camera, max_steps=120)
+    assert not episode.target_in_view(episode.state)
+    t = np.arange(80) * 0.05
+    facing = frames.hover_state(position, away + np.pi)  # hold here, facing the target
+    reference = Reference(t=t, x=np.repeat(facing[None], len(t), axis=0), u=np.zeros((len(t), 4)))
+    rule = SearchRule(yaw_rate=1.0, direction=1, confirm_frames=3)
+    log = fly_policy_batch([episode], model, backend, [target.query], renderer=renderer, expert=MPCExpert(horizon=10),
+                           references=[reference], expert_executes=[lambda step: True], search_rule=rule)[0]
+    cmds = np.asarray(log.expert_cmds)
+    seen = np.asarray(log.state_in_view)
+    assert seen.any(), "turning in place never brought the target into view"
+    first = int(np.argmax(seen))
+    # Searching: a positive (counter-clockwise) yaw rate, near the rule's, from the start.
+    assert np.all(cmds[1:first, 3] > 0.3)
+    # Once confirmed the label tracks the reference (facing the target, close to the heading
+    # that found it), so the turn stops.
+    confirmed = first + rule.confirm_frames
+    assert confirmed + 10 <= len(cmds)
+    assert abs(cmds[confirmed + 5:confirmed + 10, 3].mean()) < 0.5 * cmds[1:first, 3].mean()
