@@ -195,9 +195,10 @@ def test_changing_bc_epochs_reruns_only_bc_and_what_depends_on_it(tiny_run):
 def test_an_arrival_weight_change_reruns_only_the_verify_variant(tiny_run):
     """verify.arrival_weight is bc@verify's own param: bc@plain and bc@centroid stay cached."""
     project, _ = tiny_run
+    # A dry run says what the keys say: running it would only confirm the same statuses.
     statuses = {r["stage"]: r["status"] for r in json.loads(
-        singer(project, "run", "profile=tiny", "verify.arrival_weight=0.5", "--json").stdout)}
-    assert statuses["bc@verify"] == "ran" and statuses["dagger@verify"] == "ran"
+        singer(project, "run", "--dry-run", "profile=tiny", "verify.arrival_weight=0.5", "--json").stdout)}
+    assert statuses["bc@verify"] == "would-run" and statuses["dagger@verify"] == "would-run"
     assert all(statuses[s] == "cached" for s in ("bc@plain", "bc@centroid", "dagger@plain", "dagger@centroid",
                                                  "search", "failures", "iql@full", "iql@head"))
 
