@@ -184,11 +184,28 @@ def fly_group(jobs: list[PolicyJob]) -> list[dict]:
         torch.set_num_threads(previous)
 
 
+def episode_for(job: PolicyJob, scene, field, camera, ref, start, plant):
+    """The job's episode: its time limit (the reference's length with a margin, or the whole
+    limit from a search start), noise stream and ending rules. A job with an arrival rule ends
+    when its policy declares, so the outside settle ending is off for it."""
+    from singer.sim import frames
+    from singer.sim.episode import Episode
+
+    sim = job.sim
+    max_steps = int(min(sim["max_time_s"] * 20, max(len(ref) * 1.5, len(ref) + 40)))
+    if job.start is not None:  # a search start: the turn comes before the reference, so the whole time limit
+        max_steps = int(sim["max_time_s"] * 20)
+    return Episode(scene, scene.targets[job.target_id], start, field=field, camera=camera,
+                   params=plant, max_steps=max_steps, rng=rng_for(*job.identity, "noise"),
+                   sensor_noise_std=float(sim["sensor_noise_std"]), model_noise_std=float(sim["model_noise_std"]),
+                   success_distance=float(sim["success_distance_m"]), collision_radius=float(sim["collision_radius_m"]),
+                   settle_steps=None if job.arrival_rule is not None else frames.CONTROL_HZ)
+
+
 def _fly_group(jobs: list[PolicyJob]) -> list[dict]:
     from singer.expert.reference import Reference
     from singer.learn.rollout import fly_policy_batch
     from singer.sim.dynamics import QuadParams
-    from singer.sim.episode import Episode
 
     if len({job.fleet_key for job in jobs}) != 1:
         raise ValueError("fly_group: a batch must share world, perception, policy, image size and expert settings")
@@ -205,17 +222,8 @@ def _fly_group(jobs: list[PolicyJob]) -> list[dict]:
     for job in jobs:
         ref = Reference(t=np.asarray(job.ref_t), x=np.asarray(job.ref_x), u=np.asarray(job.ref_u))
         start, mass_factor, thrust_factor = start_state(job)
-        sim = job.sim
-        max_steps = int(min(sim["max_time_s"] * 20, max(len(ref) * 1.5, len(ref) + 40)))
-        if job.start is not None:  # a search start: the turn comes before the reference, so the whole time limit
-            max_steps = int(sim["max_time_s"] * 20)
         plant = QuadParams(mass_factor=mass_factor, thrust_factor=thrust_factor)
-        episodes.append(Episode(scene, scene.targets[job.target_id], start, field=field, camera=renderer.camera,
-                                params=plant, max_steps=max_steps, rng=rng_for(*job.identity, "noise"),
-                                sensor_noise_std=float(sim["sensor_noise_std"]),
-                                model_noise_std=float(sim["model_noise_std"]),
-                                success_distance=float(sim["success_distance_m"]),
-                                collision_radius=float(sim["collision_radius_m"])))
+        episodes.append(episode_for(job, scene, field, renderer.camera, ref, start, plant))
         references.append(ref if job.label else None)
         plants.append(plant)
         factors.append((mass_factor, thrust_factor))

@@ -65,3 +65,35 @@ def test_two_jobs_with_one_identity_are_refused():
     jobs = rollout_jobs(base(), refs_for([2]), 2, "x", 0, 0, label=False)
     with pytest.raises(ValueError, match="identity"):
         group_jobs(jobs + jobs[:1], 4)
+
+
+
+def test_a_declaring_policy_ends_its_own_flight_not_the_settle_rule():
+    """Jobs with an arrival rule fly episodes without the outside settle ending (a verify
+    policy hovering at the goal without declaring is a missed arrival, not an early end);
+    search starts get the whole time limit."""
+    from dataclasses import replace
+
+    from singer.expert.reference import Reference
+    from singer.learn.jobs import episode_for
+    from singer.sim import frames
+    from singer.sim.camera import Camera
+    from singer.sim.collision import DistanceField
+    from singer.sim.dynamics import QuadParams
+    from singer.sim.room import build_room
+
+    scene = build_room(0, density=0.3)
+    field = DistanceField.from_scene(scene)
+    hover = frames.hover_state(np.asarray(scene.start_regions["seen"]).mean(axis=0))
+    ref = Reference(t=np.arange(40) * 0.05, x=np.tile(hover, (40, 1)), u=np.zeros((40, 4)))
+    sim = {"max_time_s": 12.0, "sensor_noise_std": 0.0, "model_noise_std": 0.0, "success_distance_m": 2.0,
+           "collision_radius_m": 0.15}
+    job = rollout_jobs({**base(), "sim": sim}, {0: (0, "green clock", ref)}, 1, "t", 0, 0, label=False)[0]
+    start = hover
+    plain = episode_for(job, scene, field, Camera.scaled(32, 24), ref, start, QuadParams())
+    declaring = episode_for(replace(job, arrival_rule=(0.5, 5)), scene, field, Camera.scaled(32, 24), ref, start,
+                            QuadParams())
+    assert plain.settle_steps == frames.CONTROL_HZ and declaring.settle_steps is None
+    searching = episode_for(replace(job, start=tuple(start)), scene, field, Camera.scaled(32, 24), ref, start,
+                            QuadParams())
+    assert searching.max_steps == int(job.sim["max_time_s"] * 20) >= plain.max_steps
