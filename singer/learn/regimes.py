@@ -65,6 +65,20 @@ def _region(scene: Scene, name: str, altitude_band) -> np.ndarray:
     return box
 
 
+def _draw_starts(box, n: int, rng, max_draws: int, pose, accept) -> list[np.ndarray]:
+    """Up to `n` hover states: positions uniform in `box`, yaw from `pose(p)`, kept when
+    `accept(p, yaw)`; stops after `max_draws` candidates."""
+    starts: list[np.ndarray] = []
+    for _ in range(int(max_draws)):
+        if len(starts) == n:
+            break
+        p = rng.uniform(box[0], box[1])
+        yaw = pose(p)
+        if accept(p, yaw):
+            starts.append(frames.hover_state(p, yaw))
+    return starts
+
+
 def search_starts(scene: Scene, field, camera, target: Target, n: int, rng: np.random.Generator, *,
                   region: str = "seen", clearance: float = 0.45, altitude_band=None,
                   max_draws: int = 4000) -> list[np.ndarray]:
@@ -72,15 +86,8 @@ def search_starts(scene: Scene, field, camera, target: Target, n: int, rng: np.r
     view at their yaw, and in view from some other heading at the same position."""
     box = _region(scene, region, altitude_band)
     viewer = _Viewer(scene, field, camera, target)
-    starts: list[np.ndarray] = []
-    for _ in range(int(max_draws)):
-        if len(starts) == n:
-            break
-        p = rng.uniform(box[0], box[1])
-        yaw = rng.uniform(-np.pi, np.pi)
-        if float(field.clearance(p[None])[0]) < clearance or viewer.sees(p, yaw) or not viewer.seen_from(p):
-            continue
-        starts.append(frames.hover_state(p, yaw))
+    starts = _draw_starts(box, n, rng, max_draws, lambda p: rng.uniform(-np.pi, np.pi), lambda p, yaw: (
+        float(field.clearance(p[None])[0]) >= clearance and not viewer.sees(p, yaw) and viewer.seen_from(p)))
     if len(starts) < n:
         raise RegimeError(f"search regime: only {len(starts)} of {n} starts for {target.query!r} in region "
                           f"{region!r} after {max_draws} draws (target out of view, found by a turn)")
@@ -95,17 +102,14 @@ def distractor_starts(scene: Scene, field, camera, target: Target, distractor: s
     box = _region(scene, region, altitude_band)
     seen_target = _Viewer(scene, field, camera, target)
     seen_distractor = _Viewer(scene, field, camera, object_target(scene, distractor))
-    starts: list[np.ndarray] = []
-    for _ in range(int(max_draws)):
-        if len(starts) == n:
-            break
-        p = rng.uniform(box[0], box[1])
+
+    def facing(p):
         to = seen_distractor.centroid - p
-        yaw = float(np.arctan2(to[1], to[0])) + rng.uniform(-yaw_jitter, yaw_jitter)
-        if (float(field.clearance(p[None])[0]) < clearance or not seen_distractor.sees(p, yaw)
-                or seen_target.sees(p, yaw)):
-            continue
-        starts.append(frames.hover_state(p, yaw))
+        return float(np.arctan2(to[1], to[0])) + rng.uniform(-yaw_jitter, yaw_jitter)
+
+    starts = _draw_starts(box, n, rng, max_draws, facing, lambda p, yaw: (
+        float(field.clearance(p[None])[0]) >= clearance and seen_distractor.sees(p, yaw)
+        and not seen_target.sees(p, yaw)))
     if len(starts) < n:
         raise RegimeError(f"distractor regime: only {len(starts)} of {n} starts facing {distractor!r} without "
                           f"{target.query!r} in view, in region {region!r} after {max_draws} draws")
@@ -126,14 +130,8 @@ def free_starts(scene: Scene, field, n: int, rng: np.random.Generator, *, region
     """`n` hover states in `region` clear of obstacles, at a uniformly drawn yaw (the `absent`
     regime: there is nothing to see from anywhere)."""
     box = _region(scene, region, altitude_band)
-    starts: list[np.ndarray] = []
-    for _ in range(int(max_draws)):
-        if len(starts) == n:
-            break
-        p = rng.uniform(box[0], box[1])
-        yaw = rng.uniform(-np.pi, np.pi)
-        if float(field.clearance(p[None])[0]) >= clearance:
-            starts.append(frames.hover_state(p, yaw))
+    starts = _draw_starts(box, n, rng, max_draws, lambda p: rng.uniform(-np.pi, np.pi),
+                          lambda p, yaw: float(field.clearance(p[None])[0]) >= clearance)
     if len(starts) < n:
         raise RegimeError(f"only {len(starts)} of {n} obstacle-free starts in region {region!r} after {max_draws} draws")
     return starts

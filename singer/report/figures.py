@@ -262,18 +262,24 @@ def _draw_scene(ax, occ, ext, targets: Mapping[str, Sequence[float]] | None, *,
     ax.set_ylabel("y (m)")
 
 
+def _topdown_axes(occupancy, extent, targets, tracks):
+    """A figure sized to the view of `tracks` and `targets`, the scene drawn on its one axes."""
+    occ, ext = _check_occupancy(occupancy, extent)
+    view = view_limits(ext, targets, tracks)
+    fig = _new_figure(6.4, 6.4 * (view[3] - view[2]) / (view[1] - view[0]) * 0.9 + 0.8)
+    ax = fig.add_subplot(1, 1, 1)
+    _draw_scene(ax, occ, ext, targets, paths=tracks)
+    return fig, ax
+
+
 def plot_topdown_trajectories(path, *, occupancy, extent, episodes: Sequence[Mapping],
                               targets: Mapping[str, Sequence[float]] | None = None,
                               title: str | None = None) -> Path:
     """Episodes' paths over the scene's occupancy, coloured by outcome; starts as circles,
     targets as stars. `episodes` are rows with `traj_pos_m` and `outcome`."""
-    occ, ext = _check_occupancy(occupancy, extent)
     tracks = [trajectory_xyz(e)[:, :2] for e in episodes]
-    view = view_limits(ext, targets, tracks)
     with _default_style():
-        fig = _new_figure(6.4, 6.4 * (view[3] - view[2]) / (view[1] - view[0]) * 0.9 + 0.8)
-        ax = fig.add_subplot(1, 1, 1)
-        _draw_scene(ax, occ, ext, targets, paths=tracks)
+        fig, ax = _topdown_axes(occupancy, extent, targets, tracks)
         counts = {o: 0 for o in OUTCOMES}
         for outcome in OUTCOMES:
             paths = [trajectory_xyz(e)[:, :2] for e in episodes if e["outcome"] == outcome]
@@ -479,13 +485,9 @@ def plot_search_phases(path, *, occupancy, extent, episodes: Sequence[Mapping],
     target was first in view), flying (after), and where the policy declared arrival (a
     green dot at the target, a red cross elsewhere). Rows need traj_pos_m, first_in_view_s,
     declared and declared_at_target."""
-    occ, ext = _check_occupancy(occupancy, extent)
     tracks = [trajectory_xyz(e)[:, :2] for e in episodes]
-    view = view_limits(ext, targets, tracks)
     with _default_style():
-        fig = _new_figure(6.4, 6.4 * (view[3] - view[2]) / (view[1] - view[0]) * 0.9 + 0.8)
-        ax = fig.add_subplot(1, 1, 1)
-        _draw_scene(ax, occ, ext, targets, paths=tracks)
+        fig, ax = _topdown_axes(occupancy, extent, targets, tracks)
         searching, flying = [], []
         declared = {"declared": [], "false": []}
         for e, track in zip(episodes, tracks):
