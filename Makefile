@@ -24,8 +24,11 @@ run: install
 study: install
 	$(SINGER) study default
 
+# Two workers: the heavy end-to-end tests are mostly single-threaded Python; tests sharing a
+# run fixture stay on one worker (tests/conftest.py). TEST_WORKERS=0 runs them in one process.
+TEST_WORKERS ?= 2
 test: install
-	$(BIN)/python -m pytest tests
+	$(BIN)/python -m pytest tests -n $(TEST_WORKERS) --dist loadgroup
 
 bench: install
 	$(BIN)/python -m bench

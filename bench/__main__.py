@@ -18,6 +18,8 @@ import time
 import traceback
 from pathlib import Path
 
+import singer  # noqa: F401  (sets the reproducible-math environment before a benchmark imports torch)
+
 HERE = Path(__file__).resolve().parent
 
 

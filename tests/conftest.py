@@ -76,3 +76,16 @@ def project_copy(tmp_path_factory) -> Path:
     """A copy of this repository's own pipeline (pipeline.yaml, conf/, stages/) with its
     singer/ linked in, so a test runs the real pipeline without touching the checkout."""
     return scratch_project(REPO, tmp_path_factory.mktemp("project"), copy=PROJECT_FILES, link=("singer",))
+
+
+# Shared expensive fixtures, by name: tests that use one run on the same xdist worker, so it is
+# built once per session (`make test` runs two workers with --dist loadgroup).
+SHARED_RUN_FIXTURES = ("tiny_bc",)
+
+
+def pytest_collection_modifyitems(config, items):
+    """One xdist group per test module (its module-scoped fixtures are built once), except that
+    the tests using a shared run fixture form one group across modules."""
+    for item in items:
+        shared = next((name for name in SHARED_RUN_FIXTURES if name in getattr(item, "fixturenames", ())), None)
+        item.add_marker(pytest.mark.xdist_group(shared or item.nodeid.split("::", 1)[0]))

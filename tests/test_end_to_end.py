@@ -181,15 +181,22 @@ def test_rerun_is_cached_and_lineage_reaches_every_upstream_stage(tiny_run):
 
 
 def test_changing_bc_epochs_reruns_only_bc_and_what_depends_on_it(tiny_run):
+    """The ablation workflow: one value changed, and exactly bc and what reads it go stale.
+    The whole pipeline's plan comes from a dry run (what the keys say); bc@plain then really
+    reruns on the cached upstream, so a stale key is also a stage that runs."""
     project, _ = tiny_run
     epochs = json.loads(singer(project, "show", "bc@plain", "profile=tiny", "--json").stdout)["summary"]["epochs"]
-    statuses = {r["stage"]: r["status"]
-                for r in json.loads(singer(project, "run", "profile=tiny", f"bc.epochs={epochs + 1}", "--json").stdout)}
+    change = ("profile=tiny", f"bc.epochs={epochs + 1}")
+    plan = {r["stage"]: r for r in json.loads(singer(project, "run", "--dry-run", *change, "--json").stdout)}
     rerun = {"bc@plain", "bc@centroid", "bc@verify", "dagger@plain", "dagger@centroid", "dagger@verify", "failures",
              "iql@full", "iql@head", "evaluate", "report"}
-    assert {s for s, v in statuses.items() if v == "ran"} <= rerun
-    assert {"bc@plain", "bc@centroid", "bc@verify"} <= {s for s, v in statuses.items() if v == "ran"}
-    assert all(statuses[s] == "cached" for s in ("scene", "expert", "augment", "perception_train", "heatmaps", "search"))
+    assert {s for s, r in plan.items() if r["status"] == "would-run"} == rerun
+    assert any("bc.epochs" in reason for reason in plan["bc@plain"]["reasons"]), plan["bc@plain"]["reasons"]
+    statuses = {r["stage"]: r["status"] for r in json.loads(singer(project, "run", "bc@plain", *change, "--json").stdout)}
+    assert statuses.pop("bc@plain") == "ran"
+    assert set(statuses.values()) == {"cached"} and {"scene", "expert", "augment", "heatmaps"} <= set(statuses)
+    summary = json.loads(singer(project, "show", "bc@plain", *change, "--json").stdout)["summary"]
+    assert summary["epochs"] == epochs + 1
 
 
 def test_an_arrival_weight_change_reruns_only_the_verify_variant(tiny_run):
