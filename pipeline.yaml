@@ -37,7 +37,8 @@ stages:
 
   search:
     run: stages.search:run
-    params: [verify.search, verify.demos_per_object, expert, sim, camera, perception]
+    params: [verify.search, verify.demos_per_object, verify.absent_demos_per_query, verify.absent_demo_turns, expert,
+             sim, camera, perception]
     files: [perception.clipseg.path]  # CLIPSeg weights folder, when perception=clipseg
     deps: [scene.ply, scene.meta, scene.field, expert.trajectories,
            perception_train.weights, perception_train.config, perception_train.embeddings]
@@ -63,7 +64,8 @@ stages:
       verify:                 # beyond the paper: + search rollouts, search-convention labels, declared arrival
         set: {policy.centroid: true, policy.arrival: true}
         deps: [search.samples, search.heatmaps, search.searches]
-        params: [verify]
+        params: [verify.search, verify.threshold, verify.consecutive, verify.search_rollouts_per_round,
+                 verify.arrival_weight]
     run: stages.dagger:run
     params: [dagger, policy, camera, sim, rollout, augment, expert.mpc, perception]
     files: [perception.clipseg.path]  # CLIPSeg weights folder, when perception=clipseg
@@ -91,8 +93,9 @@ stages:
 
   evaluate:
     run: stages.evaluate:run
-    params: [evaluate, sim, rollout, camera, perception, expert.mpc, augment, verify, expert.altitude_band_m,
-             expert.clearance_m]
+    params: [evaluate, sim, rollout, camera, perception, expert.mpc, augment, expert.altitude_band_m,
+             expert.clearance_m, verify.threshold, verify.consecutive, verify.search_per_object,
+             verify.distractor_per_object, verify.absent_per_query]
     files: [perception.clipseg.path]  # CLIPSeg weights folder, when perception=clipseg
     deps: [scene.ply, scene.meta, scene.field, expert.trajectories, expert.launches,
            failures.hard, perception_train.weights, perception_train.config, perception_train.embeddings,
@@ -105,7 +108,7 @@ stages:
   report:
     run: stages.report:run
     publish: reports/latest     # the engine copies the outputs here after every run, cached or not
-    params: [report, camera, perception.eval_backend]
+    params: [report, camera, perception.eval_backend, verify.search.yaw_rate_rps]
     deps: [evaluate.episodes, dagger@plain.rounds, dagger@centroid.rounds,
            bc@plain.curves, bc@centroid.curves, scene.ply, scene.meta, scene.field,
            heatmaps.heatmaps, augment.samples, perception_train.metrics,

@@ -74,6 +74,8 @@ verify:                      # beyond the paper: search when the target is out o
     direction: 1             # +1 counter-clockwise seen from above, -1 clockwise
     confirm_frames: 3        # steps in a row with the target in view before it plans and flies
   demos_per_object: 12       # search demonstrations per object (the search stage): starts with the target out of view
+  absent_demos_per_query: 0  # search stage: demos per absent query (nothing to find: hold and turn), none by default
+  absent_demo_turns: 1.25    # how long each of those turns in place, in full turns
   arrival_weight: 1.0        # weight of the arrival BCE beside the command MSE (bc@verify, dagger@verify)
   threshold: 0.5             # arrival probability that counts as "I am there"
   consecutive: 5             # steps in a row above it before the policy's episode ends

@@ -148,6 +148,8 @@ class Verify:
 
     search: Search = field()
     demos_per_object: int = _ge(1)
+    absent_demos_per_query: int = _ge(0)
+    absent_demo_turns: float = field(metadata={"gt": 0.0})
     arrival_weight: float = _ge(0.0)
     threshold: float = field(metadata={"gt": 0.0, "lt": 1.0})
     consecutive: int = _ge(1)

@@ -62,7 +62,9 @@ def run(ctx):
     from singer.report.markdown import build_report
     from singer.report.figures import plot_search_phases
     from singer.report.tables import ALL_POLICIES, REGIMES, load_episodes, outcome_breakdown, table1_seen
+    from singer.report.abstention import abstention_markdown
     from singer.report.verification import verification_markdown
+    from singer.sim.frames import CONTROL_HZ
 
     paths = world_paths(ctx)
     scene = load_scene(paths["ply"], paths["meta"])
@@ -105,14 +107,19 @@ def run(ctx):
     search = sample_episodes(episode_table, policy="dagger@verify", regime="search")
     plot_search_phases(ctx.output("search_tracks"), occupancy=occ, extent=extent, targets=targets, episodes=search,
                        title="dagger@verify from search starts (target out of view)")
+    flights = episode_table.drop_columns(["traj_pos_m"]).to_pylist()
     text += ("\n## Beyond the paper: search and declared arrival\n\n"
              "`dagger@verify` (centroid + an arrival output + search demonstrations) declares its own arrival; "
              "`dagger@centroid` flies the same starts and is judged from outside. Declared success: declared inside "
              "the success distance with the target in view; false arrival: declared anywhere else; missed arrival: "
              "was there, never declared; SPL with the expert's RRT* path from the start as the shortest path. "
              "Rates with Wilson 95 % intervals, means with normal 95 % intervals.\n\n"
-             + verification_markdown(episode_table.drop_columns(["traj_pos_m"]).to_pylist(),
+             + verification_markdown(flights,
                                      perception=str(ctx.cfg.perception.eval_backend)) + f"\n\n![search tracks]({ctx.output('search_tracks').name})\n\n"
+             + "### Saying \"not found\" on absent queries\n\n"
+             + abstention_markdown(flights, yaw_rate_rps=float(ctx.cfg.verify.search.yaw_rate_rps),
+                                   control_hz=float(CONTROL_HZ), perception=str(ctx.cfg.perception.eval_backend))
+             + "\n\n"
              + "Sources: episodes " + sources["evaluate.episodes"][:12] + "\n")
     ctx.output("report").write_text(text)
     ctx.summary.update(best_policy=best, episodes=len(episodes))

@@ -133,6 +133,8 @@ def test_report_tables_hold_numbers_and_figures_are_drawn(tiny_run):
     assert sum(int(row[2]) for row in verification) == len(beyond) + sum(
         r["policy"] == "dagger@centroid" and r["regime"] in ("seen", "unseen") and r["perception"] == "learned" for r in rows)
     assert "## Beyond the paper: search and declared arrival" in report
+    absent = sum(r["policy"] == "dagger@verify" and r["regime"] == "absent" and r["perception"] == "learned" for r in rows)
+    assert absent > 0 and f"`dagger@verify` on `absent` queries ({absent} flights)" in report
 
     import matplotlib.image
 
