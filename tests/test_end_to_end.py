@@ -212,6 +212,19 @@ def test_an_arrival_weight_change_reruns_only_the_verify_variant(tiny_run):
                                                  "search", "failures", "iql@full", "iql@head"))
 
 
+def test_verify_values_rerun_only_the_stages_that_read_them(tiny_run):
+    """dagger@verify and evaluate declare the verify keys they read: an evaluation count
+    leaves the trained verify policy cached, an absent-demo count reaches it through search."""
+    project, _ = tiny_run
+
+    def would_run(*overrides):
+        rows = json.loads(singer(project, "run", "--dry-run", "profile=tiny", *overrides, "--json").stdout)
+        return {r["stage"] for r in rows if r["status"] == "would-run"}
+
+    assert would_run("verify.search_per_object=2") == {"evaluate", "report"}
+    assert would_run("verify.absent_demos_per_query=1") == {"search", "bc@verify", "dagger@verify", "evaluate", "report"}
+
+
 def test_a_two_seed_study_runs_end_to_end(tiny_run):
     """`singer study` on the real pipeline: seed 0 is the fixture's run (cached), seed 1 runs;
     the aggregate has per-seed rows, intervals and one McNemar row per comparison."""
