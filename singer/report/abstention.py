@@ -28,6 +28,7 @@ from collections.abc import Iterable, Mapping
 import numpy as np
 
 from singer.report.tables import Rate
+from singer.report.verification import _pct as _rate  # "p% [lo, hi]", the report's rate cell
 
 REQUIRED = ("policy", "regime", "declared", "declared_at_target", "collision", "steps")
 
@@ -92,17 +93,8 @@ def _checked(rows: Iterable[Mapping]) -> list[Mapping]:
     return rows
 
 
-def _rate(rate: dict) -> str:
-    if rate["rate"] is None:
-        return "n/a"
-    return f"{100 * rate['rate']:.1f}% [{100 * rate['ci95_low']:.1f}, {100 * rate['ci95_high']:.1f}]"
-
-
-def _pct(rate: dict) -> str:
-    if rate["rate"] is None:
-        return "n/a"
-    return (f"{rate['count']}/{rate['runs']} = {100 * rate['rate']:.1f}% "
-            f"[{100 * rate['ci95_low']:.1f}, {100 * rate['ci95_high']:.1f}]")
+def _count_and_rate(rate: dict) -> str:
+    return "n/a" if rate["rate"] is None else f"{rate['count']}/{rate['runs']} = {_rate(rate)}"
 
 
 def abstention_markdown(rows: Iterable[Mapping], *, yaw_rate_rps: float, control_hz: float,
@@ -131,8 +123,8 @@ def abstention_markdown(rows: Iterable[Mapping], *, yaw_rate_rps: float, control
     costs = [(regime, c) for regime, c in costs if c["flights"]]
     if costs:
         lines += ["", "What the same timeout costs where the target exists (declared successes declared after it):",
-                  ""] + [f"- {regime}: {_pct(c['cut_by_timeout'])} of flights "
-                         f"(declared success {_pct(c['declared_success'])})" for regime, c in costs]
+                  ""] + [f"- {regime}: {_count_and_rate(c['cut_by_timeout'])} of flights "
+                         f"(declared success {_count_and_rate(c['declared_success'])})" for regime, c in costs]
     lines += ["", "Form A, a learned \"not found\" output, is not learnable by SV-Net as it stands: its inputs are "
               "the current frame, state and 0.25 s of history, and after one full turn in place they repeat the "
               "inputs of the turn's start while the label changes. It would need memory or a search clock as an input."]

@@ -7,28 +7,9 @@ from singer.expert.absent import absent_search_steps, fly_absent_search
 from singer.expert.mpc import MPCExpert
 from singer.expert.search import SearchRule
 from singer.sim import frames
-from singer.sim.camera import Camera
-from singer.sim.collision import DistanceField
 from singer.sim.episode import Episode
-from singer.sim.scene import Scene, Target
 
-BOUNDS = np.array([[0.0, 0.0, 0.0], [6.0, 5.0, 2.5]])
-CENTROID = np.array([4.5, 2.5, 1.2])
 START = np.array([2.0, 2.5, 1.2])
-
-
-@pytest.fixture(scope="module")
-def world():
-    rng = np.random.default_rng(0)
-    d = rng.normal(size=(400, 3))
-    pts = CENTROID + 0.15 * d / np.linalg.norm(d, axis=1, keepdims=True)
-    n = len(pts)
-    scene = Scene(
-        means=pts.astype(np.float32), log_scales=np.full((n, 3), np.log(0.03), np.float32),
-        quats=np.tile(np.array([1, 0, 0, 0], np.float32), (n, 1)), opacity_logits=np.full(n, 4.0, np.float32),
-        sh=np.zeros((n, 1, 3), np.float32), labels=np.zeros(n, np.int32), label_names=["green clock"],
-        bounds=BOUNDS, targets=[Target("green clock", 0, CENTROID, r1=1.2, r2=0.3)])
-    return scene, DistanceField.from_points(pts, BOUNDS, voxel=0.05), Camera.scaled(64, 36)
 
 
 def test_steps_of_a_number_of_turns():

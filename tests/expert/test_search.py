@@ -8,34 +8,11 @@ from singer.expert.mpc import MPCExpert
 from singer.expert.search import (SearchingExpert, SearchPhase, SearchRule, fly_searching_expert,
                                   hold_and_turn_reference, rrt_planner)
 from singer.sim import frames
-from singer.sim.camera import Camera
-from singer.sim.collision import DistanceField
 from singer.sim.episode import Episode
-from singer.sim.scene import Scene, Target
 
-BOUNDS = np.array([[0.0, 0.0, 0.0], [6.0, 5.0, 2.5]])
-CENTROID = np.array([4.5, 2.5, 1.2])
+CENTROID = np.array([4.5, 2.5, 1.2])  # as the `world` fixture (conftest.py)
 START = np.array([2.0, 2.5, 1.2])
 GOAL = np.array([3.3, 2.5, 1.2])
-
-
-def _sphere(center, radius, n, rng):
-    d = rng.normal(size=(n, 3))
-    return center + radius * d / np.linalg.norm(d, axis=1, keepdims=True)
-
-
-@pytest.fixture(scope="module")
-def world():
-    rng = np.random.default_rng(0)
-    pts = _sphere(CENTROID, 0.15, 400, rng)
-    n = len(pts)
-    scene = Scene(
-        means=pts.astype(np.float32), log_scales=np.full((n, 3), np.log(0.03), np.float32),
-        quats=np.tile(np.array([1, 0, 0, 0], np.float32), (n, 1)), opacity_logits=np.full(n, 4.0, np.float32),
-        sh=np.zeros((n, 1, 3), np.float32), labels=np.zeros(n, np.int32), label_names=["green clock"],
-        bounds=BOUNDS, targets=[Target("green clock", 0, CENTROID, r1=1.2, r2=0.3)])
-    field = DistanceField.from_points(pts, BOUNDS, voxel=0.05)
-    return scene, field, Camera.scaled(64, 36)
 
 
 @pytest.fixture(scope="module")
