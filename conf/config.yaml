@@ -12,6 +12,8 @@ seed: 0
 engine:
   strict_env: false         # true: third-party package versions the stage imports enter its cache key
   jobs: 1                   # stages run at once: independent ones (bc@plain, bc@centroid) in child processes
+  skip: []                  # stages to leave out, e.g. [search, failures]: a stage needing a left-out stage's output
+                            # is left out too, unless pipeline.yaml marks that dep optional (`?`); keys unchanged
 
 collision:
   voxel_m: 0.05
@@ -124,6 +126,8 @@ evaluate:
   oracle_backend: similarity
   hard_heldout_per_branch: 3 # fresh start perturbations per hard branch (new identities): Table 3 without the
                              # selection bias of re-flying the very starts where DAgger failed
+  seen_branches: null        # seen starts cycle over each target's first N training branches (null: all); the
+                             # scale study sets 12, so runs at 12, 36 and 110 branches fly the same seen starts
 
 report:
   examples: 4

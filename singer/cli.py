@@ -70,6 +70,13 @@ def cmd_run(args) -> int:
                 if not args.json:
                     why = "; ".join(row.reasons) if row.reasons else ("never run" if row.state == "never-run" else "")
                     print(f"{row.stage}  {status}" + (f"  ({why})" if why else ""), flush=True)
+            for name, why in spec.skipped.items():
+                entry = {"stage": name, "status": "left-out", "seconds": 0.0, "key": None, "reasons": [why]}
+                if args.multirun:
+                    entry["overrides"] = member
+                everything.append(entry)
+                if not args.json:
+                    print(f"{name}  left-out  ({why})", flush=True)
             continue
         echo = (lambda line: None) if args.json else None
         results = Runner(project, echo=echo).run(targets or None, force or None)
@@ -111,17 +118,21 @@ def cmd_status(args) -> int:
     names = project.spec.resolve_targets(targets) if targets else None
     rows = assess(project, names)
     project.close()
+    skipped = project.spec.skipped
     if args.json:
         print(json.dumps([{"stage": r.stage, "state": r.state, "reasons": r.reasons, "warnings": r.warnings}
-                          for r in rows], indent=1))
+                          for r in rows] + [{"stage": n, "state": "left-out", "reasons": [why], "warnings": []}
+                                            for n, why in skipped.items()], indent=1))
         return 0
-    width = max(len(r.stage) for r in rows) if rows else 0
+    width = max([len(r.stage) for r in rows] + [len(n) for n in skipped]) if rows or skipped else 0
     for row in rows:
         print(f"{row.stage.ljust(width)}  {row.state}")
         for reason in row.reasons:
             print(f"{' ' * width}    - {reason}")
         for warning in row.warnings:
             print(f"{' ' * width}    ! {warning} (engine.strict_env=true puts versions in the key)")
+    for name, why in skipped.items():
+        print(f"{name.ljust(width)}  left-out  ({why})")
     return 0
 
 

@@ -40,6 +40,7 @@ class Engine:
 
     strict_env: bool  # third-party package versions a stage imports enter its cache key
     jobs: int = _ge(1)  # stages run at once (independent ones, each in a child process); not in any key
+    skip: list[str] = field(default_factory=list)  # stages left out of the run, and what needs them (not in any key)
 
 
 @dataclass
@@ -216,6 +217,7 @@ class Evaluate:
     mcap_episodes: int = _ge(0)
     oracle_backend: HeatmapBackend = field()
     hard_heldout_per_branch: int = _ge(0)  # fresh starts per hard branch (0: no held-out hard regime)
+    seen_branches: int | None = field(default=None, metadata={"ge": 1})  # seen starts from each target's first N branches
 
 
 @dataclass

@@ -35,7 +35,11 @@ VERIFY_REGIMES = ("search", "distractor", "absent")
 
 
 def episode_jobs(base: dict, refs: dict, seen_per_object: int, launches: dict, hard: list, seed: int,
-                 regimes=("seen", "unseen", "hard"), queries=None, heldout_per_branch: int = 0, **fields) -> list:
+                 regimes=("seen", "unseen", "hard"), queries=None, heldout_per_branch: int = 0,
+                 seen_branches: int | None = None, **fields) -> list:
+    """`seen_branches`: the seen starts cycle over each target's first that many training
+    branches (by id) instead of all of them, so runs trained on more branches of the same
+    planner tree (nested branch sets) fly the very same seen starts."""
     jobs = []
     _job = functools.partial(_regime_job, **fields)
     if "seen" in regimes:
@@ -43,6 +47,7 @@ def episode_jobs(base: dict, refs: dict, seen_per_object: int, launches: dict, h
         for b, (tid, _, _) in sorted(refs["train"].items()):
             by_target.setdefault(tid, []).append(b)
         for tid, branches in sorted(by_target.items()):
+            branches = branches[: int(seen_branches)] if seen_branches else branches
             for k in range(seen_per_object):
                 b = branches[k % len(branches)]
                 jobs.append(_job(base, refs["train"][b], b, "seen", [seed, "eval-seen", b, k]))
@@ -141,7 +146,10 @@ def run(ctx):
     for b in sorted(launches):
         per_target.setdefault(refs["unseen"][b][0], []).append(b)
     launches = {b for bs in per_target.values() for b in bs[: int(cfg.unseen_per_object)]}
-    hard = json.loads(ctx.input("failures.hard").read_text())
+    # Each policy the run has is flown (`engine.skip` may leave some out); the hard regimes need
+    # the failure stage's branches.
+    policies = [n for n in TABLE1 + IQL + [VERIFY] if ctx.has_input(f"{n}.weights")]
+    hard = json.loads(ctx.input("failures.hard").read_text()) if ctx.has_input("failures.hard") else []
     queries = None
     if cfg.get("queries"):
         # Only these objects; an unknown query is bad input (exit 2), not an empty table.
@@ -157,8 +165,9 @@ def run(ctx):
     first_branch: dict[int, int] = {}
     for b, (tid, _, _) in sorted(refs["train"].items()):
         first_branch.setdefault(tid, b)
+    # The verification regimes compare dagger@verify with dagger@centroid: flown when both are here.
     entries = verification_starts(ctx, scene, field, Camera.scaled(int(ctx.cfg.camera.width), int(ctx.cfg.camera.height)),
-                                  first_branch, queries)
+                                  first_branch, queries) if VERIFY in policies else []
     goals = {tid: refs["train"][b][2].x[-1, :3] for tid, b in first_branch.items()}
     findable = [e for e in entries if e["regime"] != "absent"]
     by_target: dict[int, list] = {}
@@ -174,11 +183,11 @@ def run(ctx):
     v = ctx.cfg.verify
     arrival_rule = (float(v.threshold), int(v.consecutive))
 
-    hard_regimes = ("hard", "hard_heldout")
+    hard_regimes = ("hard", "hard_heldout") if hard else ()
     plan = [(name, learned, ("seen", "unseen", *hard_regimes) if name == "dagger@centroid" else ("seen", "unseen"))
-            for name in TABLE1]
-    plan += [(name, learned, ("unseen", *hard_regimes)) for name in IQL]
-    plan += [(VERIFY, learned, ("seen", "unseen"))]
+            for name in TABLE1 if name in policies]
+    plan += [(name, learned, ("unseen", *hard_regimes)) for name in IQL if name in policies]
+    plan += [(VERIFY, learned, ("seen", "unseen"))] if VERIFY in policies else []
     rows = {k: [] for k in ("policy", "regime", "perception", "query", "episode", "branch_id", "outcome", "success",
                             "collision", "final_distance_m", "steps", "traj_pos_m", "declared", "declared_at_target",
                             "ever_at_target", "path_length_m", "shortest_path_m", "first_in_view_s")}
@@ -190,7 +199,7 @@ def run(ctx):
         base = job_base(ctx, backend, ctx.input(f"{name}.weights"), ctx.input(f"{name}.config"))
         fields = {"arrival_rule": arrival_rule} if name == VERIFY else {}
         jobs = episode_jobs(base, refs, int(cfg.seen_per_object), launches, hard, ctx.seed, regimes, queries,
-                            int(cfg.hard_heldout_per_branch), **fields)
+                            int(cfg.hard_heldout_per_branch), cfg.get("seen_branches"), **fields)
         jobs = [replace(job, extra={"shortest_path_m": path_length(np.asarray(job.ref_x)[:, :3])}) for job in jobs]
         jobs += verification_jobs(base, refs["train"], list(verification), ctx.seed, **fields)
         jobs = [replace(job, keep_images=len(logged) + i < int(cfg.mcap_episodes) and name == "dagger@centroid")
@@ -221,16 +230,19 @@ def run(ctx):
 
     for name, backend, regimes in plan:
         fly_policy(name, backend, regimes)
-    for name in ("dagger@centroid", VERIFY):  # the verification regimes, on the same starts
-        fly_policy(name, learned, (), entries)
+    if entries:
+        for name in ("dagger@centroid", VERIFY):  # the verification regimes, on the same starts
+            if name in policies:
+                fly_policy(name, learned, (), entries)
     # The best Table-1 policy on seen flights, again with the oracle heatmaps.
     success = {}
-    for name in TABLE1:
+    table1 = [n for n in TABLE1 if n in policies]
+    for name in table1:
         mask = [p == name and r == "seen" for p, r in zip(rows["policy"], rows["regime"])]
         success[name] = float(np.mean([s for s, m in zip(rows["success"], mask) if m])) if any(mask) else 0.0
-    best = max(TABLE1, key=lambda n: (success[n], TABLE1.index(n)))
+    best = max(table1, key=lambda n: (success[n], TABLE1.index(n))) if table1 else None
     oracle = str(cfg.oracle_backend)
-    if oracle != learned:
+    if best is not None and oracle != learned:
         fly_policy(best, oracle, ("seen", "unseen"))
 
     import pyarrow as pa
@@ -250,5 +262,5 @@ def run(ctx):
                 log.step_info(topic + "/info", t, res["executed_cmds"][j], bearing=res["centroid"][j][0],
                               elevation=res["centroid"][j][1], size=res["centroid"][j][2],
                               confidence=res["centroid"][j][3])
-    ctx.summary.update(episodes=len(rows["policy"]), best_policy=best, seen_success=success,
+    ctx.summary.update(episodes=len(rows["policy"]), policies=policies, best_policy=best, seen_success=success,
                        verification_starts={r: sum(e["regime"] == r for e in entries) for r in VERIFY_REGIMES})

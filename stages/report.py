@@ -57,14 +57,10 @@ def heatmap_examples(samples_path, heatmaps_path, width: int, height: int, count
 def run(ctx):
     import pyarrow as pa
 
-    from singer.report.figures import (plot_failure_examples, plot_heatmap_examples, plot_topdown_trajectories,
-                                       sample_episodes, standard_figures)
+    from singer.report.figures import (plot_failure_examples, plot_heatmap_examples, plot_placeholder,
+                                       plot_topdown_trajectories, sample_episodes, standard_figures)
     from singer.report.markdown import build_report
-    from singer.report.figures import plot_search_phases
     from singer.report.tables import ALL_POLICIES, REGIMES, load_episodes, outcome_breakdown, table1_seen
-    from singer.report.abstention import abstention_markdown
-    from singer.report.verification import verification_markdown
-    from singer.sim.frames import CONTROL_HZ
 
     paths = world_paths(ctx)
     scene = load_scene(paths["ply"], paths["meta"])
@@ -73,13 +69,19 @@ def run(ctx):
     all_episodes = load_episodes(episode_table)  # validated rows for the tables; figures need the trajectories too
     # The paper's tables and figures see the paper's policies and regimes only.
     episodes = [r for r in all_episodes if r["policy"] in ALL_POLICIES and r["regime"] in REGIMES]
-    rounds = pa.concat_tables([read_table(ctx.input(f"dagger@{v}.rounds")) for v in ("plain", "centroid")])
-    curves = pa.concat_tables([read_table(ctx.input(f"bc@{v}.curves")) for v in ("plain", "centroid")])
-    sources = {name: _hash_of(ctx, name) for name in SOURCES}
+    # A variant left out of the run (`engine.skip`) has no rounds or curves; its rows are absent.
+    rounds = _concat([read_table(ctx.input(f"dagger@{v}.rounds")) for v in ("plain", "centroid")
+                      if ctx.has_input(f"dagger@{v}.rounds")])
+    curves = _concat([read_table(ctx.input(f"bc@{v}.curves")) for v in ("plain", "centroid")
+                      if ctx.has_input(f"bc@{v}.curves")])
+    sources = {name: _hash_of(ctx, name) for name in SOURCES if ctx.has_input(name)}
 
     rows1 = table1_seen(episodes)
     success = {r.keys["policy"] if isinstance(r.keys, dict) else r.keys[0]: r.summary.success.rate or 0.0 for r in rows1}
-    best = max(success, key=lambda k: success[k]) if success else "dagger@centroid"
+    # The policy evaluate flew again with the oracle heatmaps is its best; ties broken as there.
+    oracle_flown = {r["policy"] for r in all_episodes if r["perception"] != str(ctx.cfg.perception.eval_backend)}
+    best = (oracle_flown.pop() if len(oracle_flown) == 1
+            else max(success, key=lambda k: success[k]) if success else "dagger@centroid")
 
     out_dir = ctx.output("report").parent
     figure_files = standard_figures(out_dir, breakdown=outcome_breakdown(episodes), rounds=rounds, curves=curves)
@@ -87,6 +89,10 @@ def run(ctx):
         target = ctx.output(name)
         if (out_dir / produced) != target:
             shutil.move(out_dir / produced, target)
+    for name in ("outcomes", "dagger_curve", "bc_loss"):
+        if name not in figure_files:
+            plot_placeholder(ctx.output(name), f"{name}: nothing to draw in this run (its stages were left out "
+                                               f"or flew no episodes)")
     mid_altitude = float(np.mean(np.asarray(scene.bounds)[:, 2].clip(0.8, 1.6)))
     occ, extent = occupancy_slice(field, altitude=min(max(mid_altitude, 0.8), 1.6))
     targets = {t.query: list(map(float, t.centroid)) for t in scene.targets}
@@ -104,11 +110,25 @@ def run(ctx):
              f"{metrics.get('distractor_frames', 0)} distractor-only frames, miss rate {_fmt(metrics.get('miss_rate'))}."]
     text = build_report(episodes=episodes, rounds=rounds, curves=curves, sources=sources,
                         figures={name: ctx.output(name).name for name in FIGURES}, best_policy=best, notes=notes)
-    search = sample_episodes(episode_table, policy="dagger@verify", regime="search")
+    flights = episode_table.drop_columns(["traj_pos_m"]).to_pylist()
+    if any(f["policy"] == "dagger@verify" for f in flights):
+        search = sample_episodes(episode_table, policy="dagger@verify", regime="search")
+        text += _verification_section(ctx, flights, search, occ, extent, targets, sources)
+    else:
+        plot_placeholder(ctx.output("search_tracks"), "search tracks: dagger@verify was left out of this run")
+    ctx.output("report").write_text(text)
+    ctx.summary.update(best_policy=best, episodes=len(episodes))
+
+
+def _verification_section(ctx, flights, search, occ, extent, targets, sources) -> str:
+    from singer.report.abstention import abstention_markdown
+    from singer.report.figures import plot_search_phases
+    from singer.report.verification import verification_markdown
+    from singer.sim.frames import CONTROL_HZ
+
     plot_search_phases(ctx.output("search_tracks"), occupancy=occ, extent=extent, targets=targets, episodes=search,
                        title="dagger@verify from search starts (target out of view)")
-    flights = episode_table.drop_columns(["traj_pos_m"]).to_pylist()
-    text += ("\n## Beyond the paper: search and declared arrival\n\n"
+    return ("\n## Beyond the paper: search and declared arrival\n\n"
              "`dagger@verify` (centroid + an arrival output + search demonstrations) declares its own arrival; "
              "`dagger@centroid` flies the same starts and is judged from outside. Declared success: declared inside "
              "the success distance with the target in view; false arrival: declared anywhere else; missed arrival: "
@@ -121,8 +141,12 @@ def run(ctx):
                                    control_hz=float(CONTROL_HZ), perception=str(ctx.cfg.perception.eval_backend))
              + "\n\n"
              + "Sources: episodes " + sources["evaluate.episodes"][:12] + "\n")
-    ctx.output("report").write_text(text)
-    ctx.summary.update(best_policy=best, episodes=len(episodes))
+
+
+def _concat(tables):
+    import pyarrow as pa
+
+    return pa.concat_tables(tables) if tables else None
 
 
 def _fmt(value) -> str:

@@ -254,3 +254,25 @@ def test_a_two_seed_study_runs_end_to_end(tiny_run):
     tree = json.loads(singer(project, "lineage", "study@tiny2", "--json").stdout)["lineage"]
     assert {e["dep"] for e in tree["inputs"]} == {"seed0/evaluate.episodes", "seed1/evaluate.episodes"}
     assert all(e["producer"]["name"] == "evaluate" for e in tree["inputs"])
+
+
+def test_leaving_stages_out_reruns_only_evaluate_and_report_without_them(tiny_run):
+    """`engine.skip=[search,failures,dagger@plain]` (what the scale study runs): the verify and
+    IQL variants go with their inputs, every kept stage stays cached, and evaluate flies only
+    the policies the run has, under a key of its own."""
+    project, _ = tiny_run
+    skip = "engine.skip=[search,failures,dagger@plain]"
+    rows = json.loads(singer(project, "run", "profile=tiny", skip, "--json").stdout)
+    statuses = {r["stage"]: r["status"] for r in rows}
+    assert {s for s, v in statuses.items() if v == "ran"} == {"evaluate", "report"}
+    assert not {"search", "bc@verify", "dagger@verify", "dagger@plain", "failures", "iql@full", "iql@head"} & set(statuses)
+    exported = project / "episodes-skip.parquet"
+    singer(project, "export", "profile=tiny", skip, "evaluate.episodes", str(exported))
+    flown = pq.read_table(exported, columns=["policy", "regime"]).to_pylist()
+    assert {r["policy"] for r in flown} == {"bc@plain", "bc@centroid", "dagger@centroid"}
+    assert {r["regime"] for r in flown} <= {"seen", "unseen"}  # no hard branches, no verification regimes
+    report = (project / "reports/latest/report.md").read_text()
+    assert "## Beyond the paper" not in report
+    # The full run's evaluate is still its own cached key.
+    again = {r["stage"]: r["status"] for r in json.loads(singer(project, "run", "profile=tiny", "--json").stdout)}
+    assert set(again.values()) == {"cached"}

@@ -132,10 +132,27 @@ class StageContext:
         self.loaded_modules: set[str] = set()  # modules ctx.map workers loaded (closure check)
 
     # ---- files ---------------------------------------------------------------------------
-    def input(self, dep: str) -> Path:
+    def _resolve(self, dep: str) -> str:
         resolved = self._spec.dep_templates.get(dep, dep)
         if self.variant and "${variant}" in resolved:
             resolved = resolved.replace("${variant}", self.variant)
+        return resolved
+
+    def has_input(self, dep: str) -> bool:
+        """Whether this run has input `dep`: false for an optional dep (`?`) whose stage was
+        left out (`engine.skip`); asking about a dep the stage never declared is an error."""
+        resolved = self._resolve(dep)
+        if resolved in self._inputs:
+            return True
+        if resolved in self._spec.declared:
+            return False
+        raise PipelineError(
+            f"stage '{self.name}' asked whether it has input '{dep}', which is not in its `deps:` in "
+            f"pipeline.yaml (declared: {', '.join(self._spec.deps) or 'none'})"
+        )
+
+    def input(self, dep: str) -> Path:
+        resolved = self._resolve(dep)
         if resolved not in self._inputs:
             raise PipelineError(
                 f"stage '{self.name}' asked for input '{dep}', which is not in its `deps:` in "

@@ -130,6 +130,13 @@ class Project:
         schema = load_schema(self.spec.schema) if self.spec.schema else None
         if schema is not None:
             validate_config(self.config, schema)
+        engine_cfg = self.config.get("engine") or {}
+        skip = engine_cfg.get("skip") if isinstance(engine_cfg, dict) else None
+        if skip:
+            if not isinstance(skip, list) or not all(isinstance(n, str) and n for n in skip):
+                raise PipelineError(f"config: engine.skip must be a list of stage names, got {skip!r}")
+            # Left-out stages are gone for everything after this: keys, status, runs, studies.
+            self.spec = self.spec.without(skip)
         validated: set[tuple[str, ...]] = set()  # foreach override lists already checked
         seed = self.config.get("seed")
         if not isinstance(seed, int) or isinstance(seed, bool):
@@ -168,7 +175,6 @@ class Project:
                 raise PipelineError(f"pipeline.yaml: stage '{stage.name}': foreach overrides may not change `seed`")
             self.stage_configs[stage.name] = cfg
         self.executor_config = dict(self.config.get("executor") or {})
-        engine_cfg = self.config.get("engine") or {}
         self.strict_env = bool(engine_cfg.get("strict_env", False)) if isinstance(engine_cfg, dict) else False
         jobs = engine_cfg.get("jobs", 1) if isinstance(engine_cfg, dict) else 1
         if not isinstance(jobs, int) or isinstance(jobs, bool) or jobs < 1:
@@ -603,6 +609,9 @@ class Runner:
         forced = set(spec.resolve_targets(force)) if force else set()
         names = list(dict.fromkeys(names + sorted(forced)))
         order = spec.ancestors(names)
+        if spec.skipped:
+            self.echo("left out (engine.skip): " + ", ".join(
+                n if why == "engine.skip" else f"{n} ({why})" for n, why in spec.skipped.items()))
         self.store.root.mkdir(parents=True, exist_ok=True)
         self.store.clean_stale_staging()
         results: dict[str, StageResult] = {}

@@ -11,7 +11,9 @@ Shape (keys other than these are an error, so a typo never silently disables som
         files: [dotted.path, ...]   # optional: params whose values name files or folders; their
                                     # content hashes enter the key (a folder: its sorted tree)
         deps: [stage.out, ...]      # `stage@variant.out`; `${variant}` = this variant;
-                                    # `stage@*.out` = that output of every variant
+                                    # `stage@*.out` = that output of every variant;
+                                    # a trailing `?` marks a dep optional: when its stage is
+                                    # left out (`engine.skip`), the stage runs without it
         outs: {name: file.name}     # outputs: name -> file name
         foreach:                    # optional variants: name -> {dotted.key: value} overrides
           small: {model.width: 8}   #   (Hydra override semantics: `+key` adds, groups work)
@@ -25,6 +27,9 @@ Shape (keys other than these are an error, so a typo never silently disables som
 
 A variant is addressed `NAME@VARIANT`, its outputs `NAME@VARIANT.OUT`.
 
+`PipelineSpec.without(names)` leaves stages out (the config's `engine.skip`): a stage whose
+required dep comes from a left-out stage is left out too; an optional dep is dropped.
+
 An optional top-level `schema: module:Dataclass` (imported from the project directory) is the
 config's type: the engine checks every composed config against it before any stage runs.
 """
@@ -33,7 +38,7 @@ from __future__ import annotations
 
 import importlib.util
 import re
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any
 
@@ -100,6 +105,8 @@ class Stage:
     overrides: dict[str, Any] = field(default_factory=dict)
     desc: str | None = None
     publish: str | None = None  # project-relative folder the outputs are copied to after a run
+    optional: list[str] = field(default_factory=list)  # resolved deps marked `?` in pipeline.yaml
+    declared: list[str] = field(default_factory=list)  # every resolved dep as written, before `without`
 
     @property
     def dep_stages(self) -> list[str]:
@@ -118,6 +125,37 @@ class PipelineSpec:
     stages: dict[str, Stage]  # expanded, in topological order
     bases: dict[str, list[str]]  # base name -> its stage names (variants, or itself)
     schema: str | None = None  # "module:attribute" of the config's dataclass schema
+    skipped: dict[str, str] = field(default_factory=dict)  # left-out stage -> why (see `without`)
+
+    def without(self, names: list[str]) -> "PipelineSpec":
+        """This pipeline with the stages `names` left out ('train' = every variant). A stage
+        that needs an output of a left-out stage is left out too, unless that dep is optional
+        (`?`): then it runs without it, and its key says so (the input is not in it)."""
+        if not names:
+            return self
+        skip: dict[str, str] = {}
+        for name in names:
+            if name not in self.stages and name not in self.bases:
+                raise PipelineError(f"config: engine.skip names unknown stage '{name}' (stages: {', '.join(self.stages)})")
+            for one in self.resolve_targets([name]):
+                skip[one] = "engine.skip"
+        kept: dict[str, Stage] = {}
+        for name, stage in self.stages.items():  # topological order: producers are decided first
+            if name in skip:
+                continue
+            needed = [d for d in stage.deps if split_dep(d)[0] in skip and d not in stage.optional]
+            if needed:
+                skip[name] = f"needs {', '.join(needed)}"
+                continue
+            dropped = {d for d in stage.deps if split_dep(d)[0] in skip}
+            if dropped:
+                stage = replace(stage, deps=[d for d in stage.deps if d not in dropped],
+                                dep_templates={t: d for t, d in stage.dep_templates.items() if d not in dropped},
+                                optional=[d for d in stage.optional if d not in dropped])
+            kept[name] = stage
+        bases = {b: [n for n in ns if n in kept] for b, ns in self.bases.items()}
+        return PipelineSpec(path=self.path, stages=kept, bases={b: ns for b, ns in bases.items() if ns},
+                            schema=self.schema, skipped={n: skip[n] for n in self.stages if n in skip})
 
     def resolve_targets(self, names: list[str]) -> list[str]:
         """Stage names for CLI targets: 'train' means every variant; 'train@small' one."""
@@ -127,6 +165,9 @@ class PipelineSpec:
                 out.append(name)
             elif name in self.bases:
                 out.extend(self.bases[name])
+            elif name in self.skipped or any(n.split("@", 1)[0] == name for n in self.skipped):
+                raise PipelineError(f"stage '{name}' is left out of this run (engine.skip: "
+                                    f"{self.skipped.get(name) or 'its variants are'})")
             else:
                 raise PipelineError(f"unknown stage '{name}' (stages: {', '.join(self.stages)})")
         return out
@@ -287,11 +328,16 @@ def load_spec(project: Path, check_imports: bool = True) -> PipelineSpec:
             variant = name.split("@", 1)[1] if "@" in name else None
             resolved: list[str] = []
             templates: dict[str, str] = {}
+            optional: list[str] = []
             for template in d["deps"] + (d["variant_deps"].get(variant, []) if variant else []):
+                is_optional = template.endswith("?")
+                template = template[:-1] if is_optional else template
                 dep = template.replace("${variant}", variant) if variant else template
                 for one in _expand_dep(name, dep, definitions, bases):
                     if one not in resolved:
                         resolved.append(one)
+                    if is_optional and one not in optional:
+                        optional.append(one)
                     templates.setdefault(template, one)
             expanded[name] = Stage(
                 name=name,
@@ -308,6 +354,8 @@ def load_spec(project: Path, check_imports: bool = True) -> PipelineSpec:
                 overrides=dict(d["variants"][variant]) if variant else {},
                 desc=d["desc"],
                 publish=d["publish"],
+                optional=[o for o in optional if o in resolved],
+                declared=list(resolved),
             )
     order = _topological_order(expanded)
     return PipelineSpec(path=path, stages={n: expanded[n] for n in order}, bases=bases, schema=schema)

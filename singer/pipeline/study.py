@@ -6,6 +6,7 @@ A study is a config file `conf/study/<name>.yaml`:
     members:                 # member name -> Hydra overrides (each member is one `singer run`)
       seed0: [seed=0]
       seed1: [seed=1]
+    common: [profile=small]  # optional: overrides every member gets, before its own
     inputs: [evaluate.episodes]   # stage.out of every member that the aggregate reads
     aggregate: singer.report.study:aggregate   # module:function, called as fn(ctx)
     params: {...}            # free-form settings for the aggregate; they enter its key
@@ -42,7 +43,7 @@ from singer.pipeline.errors import PipelineError
 
 STUDY_DIR = "conf/study"
 FORMAT = "singer.study.v1"
-_KEYS = {"name", "members", "inputs", "aggregate", "params", "publish", "desc"}
+_KEYS = {"name", "members", "common", "inputs", "aggregate", "params", "publish", "desc"}
 
 
 @dataclass
@@ -90,6 +91,11 @@ def load_study(project_dir, name: str, extra_members: dict[str, list[str]] | Non
             raise PipelineError(f"{path}: member name {member!r} must be a non-empty string without '/'")
         if not isinstance(overrides, list) or not all(isinstance(o, str) and "=" in o for o in overrides):
             raise PipelineError(f"{path}: member '{member}' needs a list of overrides like [seed=1], got {overrides!r}")
+    common = data.get("common") or []
+    if not isinstance(common, list) or not all(isinstance(o, str) and "=" in o for o in common):
+        raise PipelineError(f"{path}: 'common' must be a list of overrides like [profile=small], got {common!r}")
+    # A member's own overrides come last, so they win over the common ones.
+    members = {member: [*common, *overrides] for member, overrides in members.items()}
     inputs = data.get("inputs")
     if not isinstance(inputs, list) or not inputs or not all(isinstance(i, str) and "." in i for i in inputs):
         raise PipelineError(f"{path}: 'inputs' must list stage.out names, got {inputs!r}")

@@ -451,6 +451,18 @@ def plot_heatmap_examples(path, examples: Sequence[Mapping]) -> Path:
         return save_figure(fig, path)
 
 
+def plot_placeholder(path, message: str) -> Path:
+    """A small figure that says why the real one is not drawn (e.g. its inputs were left out of
+    the run), so every declared figure exists and says what happened."""
+    with _default_style():
+        fig = Figure(figsize=(4.0, 1.2))
+        FigureCanvasAgg(fig)
+        ax = fig.add_subplot(1, 1, 1)
+        ax.set_axis_off()
+        ax.text(0.5, 0.5, textwrap.fill(message, 48), ha="center", va="center", fontsize=8, transform=ax.transAxes)
+        return save_figure(fig, path)
+
+
 def standard_figures(out_dir, *, breakdown: Sequence[TableRow] | None = None, rounds=None,
                      curves=None, baselines: Mapping[str, float] | None = None) -> dict[str, str]:
     """Write the figures that need only the tables (outcomes, DAgger curve, BC losses) into
@@ -469,7 +481,7 @@ def standard_figures(out_dir, *, breakdown: Sequence[TableRow] | None = None, ro
 
 __all__ = [
     "DPI", "centroid_pixel", "plot_bc_losses", "plot_dagger_curve",
-    "plot_failure_examples", "plot_heatmap_examples", "plot_outcome_breakdown",
+    "plot_failure_examples", "plot_heatmap_examples", "plot_outcome_breakdown", "plot_placeholder",
     "plot_topdown_trajectories", "sample_episodes", "save_figure", "standard_figures",
     "trajectory_xyz",
 ]

@@ -22,15 +22,16 @@ from singer.report.stats import compare, format_p, summarize_seeds
 REGIMES = ("seen", "unseen", "hard", "hard_heldout", "search", "distractor", "absent")
 
 
-def load_outcomes(path, perception: str) -> dict:
-    """{(policy, regime): {start: success}} of one member's episodes table, for one perception."""
+def load_outcomes(path, perception: str, column: str = "success") -> dict:
+    """{(policy, regime): {start: outcome}} of one member's episodes table, for one perception;
+    the outcome is the boolean `column` (success, collision, declared_at_target, ...)."""
     import pyarrow.parquet as pq
 
-    table = pq.read_table(str(path), columns=["policy", "regime", "perception", "branch_id", "success"]).to_pydict()
+    table = pq.read_table(str(path), columns=["policy", "regime", "perception", "branch_id", column]).to_pydict()
     out: dict = {}
     seen: dict = {}
     for policy, regime, kind, branch, success in zip(table["policy"], table["regime"], table["perception"],
-                                                     table["branch_id"], table["success"]):
+                                                     table["branch_id"], table[column]):
         if kind != perception:
             continue
         count_key = (policy, regime, int(branch))

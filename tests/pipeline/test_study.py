@@ -87,3 +87,15 @@ def test_bad_studies_are_bad_input(toy, singer):
     assert proc.returncode == 2 and "unknown stage" in proc.stderr
     proc = singer(toy, "study", "bad", "numbers.count=abc")
     assert proc.returncode == 2
+
+
+def test_common_overrides_come_before_each_members_own(toy):
+    path = toy / "conf/study/shared.yaml"
+    path.write_text("members:\n  a: [seed=1]\n  b: [seed=2, numbers.count=5]\ncommon: [numbers.count=9]\n"
+                    "inputs: [compare.table]\naggregate: stages.toy_study:aggregate\n")
+    spec = load_study(toy, "shared")
+    assert spec.members == {"a": ["numbers.count=9", "seed=1"], "b": ["numbers.count=9", "seed=2", "numbers.count=5"]}
+    path.write_text("members: {a: [seed=1]}\ncommon: seed=3\ninputs: [compare.table]\n"
+                    "aggregate: stages.toy_study:aggregate\n")
+    with pytest.raises(PipelineError, match="'common' must be a list of overrides"):
+        load_study(toy, "shared")

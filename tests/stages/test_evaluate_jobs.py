@@ -40,3 +40,14 @@ def test_held_out_hard_starts_share_branches_not_identities():
     assert all(j.perturb for j in heldout)
     none = episode_jobs(BASE, REFS, 1, set(), HARD, 0, regimes=("hard_heldout",), heldout_per_branch=0)
     assert none == []
+
+
+def test_seen_branches_limits_seen_starts_to_each_targets_first_branches():
+    """With `seen_branches`, runs trained on nested branch sets fly identical seen starts."""
+    more = {**REFS["train"], 3: (0, "q0", Ref), 102: (1, "q1", Ref)}
+    few = episode_jobs(BASE, REFS, 4, set(), [], 0, regimes=("seen",), seen_branches=2)
+    many = episode_jobs(BASE, {"train": more, "unseen": {}}, 4, set(), [], 0, regimes=("seen",), seen_branches=2)
+    assert [(j.branch_id, j.identity) for j in few] == [(j.branch_id, j.identity) for j in many]
+    assert {j.branch_id for j in few} == {0, 1, 100, 101}
+    everything = episode_jobs(BASE, {"train": more, "unseen": {}}, 4, set(), [], 0, regimes=("seen",))
+    assert {j.branch_id for j in everything} == {0, 1, 2, 3, 100, 101, 102}

@@ -90,7 +90,8 @@ def compare(ctx):
     _note_call(ctx.name)
     scores = {}
     for variant in ("small", "large"):
-        scores[variant] = json.loads(ctx.input(f"evaluate@{variant}.score").read_text())["score"]
+        if ctx.has_input(f"evaluate@{variant}.score"):  # false only for an optional dep left out of the run
+            scores[variant] = json.loads(ctx.input(f"evaluate@{variant}.score").read_text())["score"]
     _write_json(ctx.output("table"), scores)
 
 

@@ -1,0 +1,106 @@
+"""The data-scale aggregate on constructed episode tables: points from overrides, pooled rows,
+paired tests at each point and across points, and the smallest significant point."""
+
+import json
+import logging
+
+import pyarrow as pa
+import pyarrow.parquet as pq
+import pytest
+
+from singer.report.scale import aggregate, member_points, override_value
+from singer.report.stats import mcnemar_exact
+from singer.report.tables import wilson_interval
+
+
+def _episodes(path, flights):
+    """flights: [(policy, regime, branch_id, success, collision)], in job order."""
+    cols = {k: [] for k in ("policy", "regime", "perception", "branch_id", "success", "collision")}
+    for policy, regime, branch, success, collided in flights:
+        for key, value in zip(cols, (policy, regime, "learned", branch, success, collided)):
+            cols[key].append(value)
+    pq.write_table(pa.table(cols), str(path))
+    return path
+
+
+class _Ctx:
+    def __init__(self, tmp_path, inputs, overrides, params):
+        self.name, self.params, self.members = "scale", params, list(inputs)
+        self.overrides = overrides
+        self._inputs, self._dir = inputs, tmp_path / "out"
+        self._dir.mkdir()
+        self.log, self.summary = logging.getLogger("t"), {}
+
+    def input(self, member, dep):
+        assert dep == "evaluate.episodes"
+        return self._inputs[member]
+
+    def output(self, name):
+        return self._dir / name
+
+
+def test_override_value_takes_the_last_setting_with_or_without_plus():
+    assert override_value(["seed=1", "expert.nbranches=12", "+expert.nbranches=36"], "expert.nbranches") == "36"
+    assert override_value(["seed=1"], "expert.nbranches") is None
+
+
+def test_a_member_without_the_scale_setting_is_bad_input():
+    with pytest.raises(ValueError, match="member 'b' does not set expert.nbranches"):
+        member_points({"a": ["expert.nbranches=12"], "b": ["seed=1"]}, "expert.nbranches", "seed")
+    with pytest.raises(ValueError, match="not a number"):
+        member_points({"a": ["expert.nbranches=many"]}, "expert.nbranches", "seed")
+    assert member_points({"a": ["expert.nbranches=12"]}, "expert.nbranches", "seed") == {"a": (12.0, "default")}
+
+
+def _member(centroid_wins: int, plain_wins: int, starts: int = 10):
+    """bc@centroid and bc@plain on `starts` seen starts (one per branch); a failure is a collision."""
+    flights = []
+    for policy, wins in (("bc@centroid", centroid_wins), ("bc@plain", plain_wins)):
+        for b in range(starts):
+            flights.append((policy, "seen", b, b < wins, b >= wins))
+    return flights
+
+
+def test_the_curve_pools_seeds_per_point_and_tests_pairs(tmp_path):
+    # 12 branches: both variants fail everywhere. 36: centroid wins 8 of 10 starts in each seed.
+    design = {"b12_s0": (12, 0, 0, 0), "b12_s1": (12, 1, 0, 0), "b36_s0": (36, 0, 8, 0), "b36_s1": (36, 1, 8, 1)}
+    inputs, overrides = {}, {}
+    for member, (x, seed, cw, pw) in design.items():
+        inputs[member] = _episodes(tmp_path / f"{member}.parquet", _member(cw, pw))
+        overrides[member] = ["evaluate.seen_branches=12", f"seed={seed}", f"expert.nbranches={x}"]
+    params = {"x": "expert.nbranches", "stratum": "seed", "comparisons": [["bc@centroid", "bc@plain", "seen"]],
+              "trend": [["bc@centroid", "seen"]], "bootstrap_resamples": 200}
+    ctx = _Ctx(tmp_path, inputs, overrides, params)
+    aggregate(ctx)
+    rows = json.loads(ctx.output("curve.json").read_text())
+    row = next(r for r in rows if (r["policy"], r["x"]) == ("bc@centroid", 36))
+    assert row["per_stratum"] == {"0": [8, 10], "1": [8, 10]}
+    assert row["success"] == pytest.approx(0.8)
+    assert row["success_ci"] == pytest.approx(list(wilson_interval(16, 20)))
+    assert row["collision"] == pytest.approx(0.2) and row["flights"] == 20
+    plain36 = next(r for r in rows if (r["policy"], r["x"]) == ("bc@plain", 36))
+    assert plain36["per_stratum"] == {"0": [0, 10], "1": [1, 10]}
+
+    tests = json.loads(ctx.output("comparisons.json").read_text())
+    at12 = next(t for t in tests if t["kind"] == "variants" and t["x"] == 12)
+    assert (at12["a_only"], at12["b_only"], at12["p_value"], at12["significant"]) == (0, 0, 1.0, False)
+    at36 = next(t for t in tests if t["kind"] == "variants" and t["x"] == 36)
+    # Seed 0: 8 centroid-only; seed 1: start 0 both succeed, starts 1-7 centroid-only.
+    assert (at36["pairs"], at36["a_only"], at36["b_only"]) == (20, 15, 0)
+    assert at36["p_value"] == pytest.approx(mcnemar_exact([True] * 15, [False] * 15).p_value)
+    assert at36["significant"] and at36["seeds_ahead"] == 2
+    trend = next(t for t in tests if t["kind"] == "trend")
+    assert (trend["x"], trend["x_base"], trend["a_only"], trend["b_only"]) == (36, 12, 16, 0)
+
+    text = ctx.output("report.md").read_text()
+    assert "bc@centroid beats bc@plain on seen from expert.nbranches = 36 on" in text
+    assert ctx.output("scale_curve.png").stat().st_size > 0
+    assert ctx.summary["points"] == [12.0, 36.0]
+
+
+def test_no_significant_point_is_said_plainly(tmp_path):
+    inputs = {m: _episodes(tmp_path / f"{m}.parquet", _member(1, 1)) for m in ("a", "b")}
+    overrides = {"a": ["expert.nbranches=12", "seed=0"], "b": ["expert.nbranches=36", "seed=0"]}
+    ctx = _Ctx(tmp_path, inputs, overrides, {"comparisons": [["bc@centroid", "bc@plain", "seen"]]})
+    aggregate(ctx)
+    assert "bc@centroid beats bc@plain on seen at none of the points measured" in ctx.output("report.md").read_text()
