@@ -7,7 +7,7 @@
     singer verify [--json]
     singer gc [--dry-run] [--keep N] [--json]
     singer export TARGET PATH [OVERRIDE ...]
-    singer study [NAME] [OVERRIDE ...] [--json]   (conf/study/NAME.yaml, default "default")
+    singer study [NAME] [OVERRIDE ...] [--members A,B] [--json]   (conf/study/NAME.yaml, default "default")
     singer render ...            (delegates to singer.sim.render_cli.main)
 
 `--project DIR` (default: the current directory) works before or after the verb. An argument
@@ -99,7 +99,8 @@ def cmd_study(args) -> int:
     if len(names) > 1:
         raise PipelineError(f"expected at most one study NAME, got {names}")
     echo = (lambda line: None) if args.json else (lambda line: print(line, flush=True))
-    result = run_study(_project(args), names[0] if names else "default", overrides, echo=echo)
+    only = [m for group in (args.members or []) for m in group.split(",") if m]
+    result = run_study(_project(args), names[0] if names else "default", overrides, echo=echo, only=only or None)
     if args.json:
         print(json.dumps({"study": result.name, "status": result.status, "key": result.key,
                           "members": result.members, "outputs": result.outputs,
@@ -327,6 +328,8 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("study", parents=[common], help="run a study's members (cached), then its aggregate")
     p.add_argument("items", nargs="*", metavar="NAME|OVERRIDE")
     p.add_argument("--json", action="store_true", help="print {study, status, key, members, outputs, seconds}")
+    p.add_argument("--members", action="append", metavar="A,B",
+                   help="run only these members and aggregate them as the study NAME-partial (results so far)")
     p.set_defaults(func=cmd_study)
 
     sub.add_parser("render", help="render views of a scene (singer.sim.render_cli)", add_help=False)

@@ -161,9 +161,26 @@ def _member_inputs(project, results, spec: StudySpec, member: str) -> dict[str, 
     return found
 
 
+def select_members(spec: StudySpec, only: list[str]) -> StudySpec:
+    """The study restricted to the members `only` (in the study's order): the results so far
+    of a long study. It is its own study, `<name>-partial`, with its own key, ref and publish
+    folder, so it never stands in for the whole."""
+    unknown = [m for m in only if m not in spec.members]
+    if unknown:
+        raise PipelineError(f"study '{spec.name}': unknown member(s) {', '.join(unknown)} "
+                            f"(members: {', '.join(spec.members)})")
+    if set(only) == set(spec.members):
+        return spec
+    return StudySpec(name=f"{spec.name}-partial", members={m: o for m, o in spec.members.items() if m in only},
+                     inputs=spec.inputs, aggregate=spec.aggregate, params=spec.params,
+                     publish=f"{spec.publish}-partial" if spec.publish else None)
+
+
 def run_study(project_dir, name: str, overrides: list[str] | None = None, *, echo: Callable = print,
-              err: Callable = None, extra_members: dict[str, list[str]] | None = None) -> StudyResult:
-    """Run every member (cached per stage), then the aggregate (cached by its key)."""
+              err: Callable = None, extra_members: dict[str, list[str]] | None = None,
+              only: list[str] | None = None) -> StudyResult:
+    """Run every member (cached per stage), then the aggregate (cached by its key); `only`:
+    just those members (`select_members`)."""
     from singer.pipeline.closure import trace
     from singer.pipeline.engine import Project, Runner, _now, environment, exit_code, key_of
     from singer.store.fsutil import remove_tree
@@ -171,6 +188,8 @@ def run_study(project_dir, name: str, overrides: list[str] | None = None, *, ech
     err = err or (lambda line: print(line, file=sys.stderr))
     t0 = time.perf_counter()
     spec = load_study(project_dir, name, extra_members)
+    if only:
+        spec = select_members(spec, only)
     overrides = list(overrides or [])
     stages = [dep.rsplit(".", 1)[0] for dep in spec.inputs]
     member_codes: dict[str, int] = {}

@@ -99,3 +99,16 @@ def test_common_overrides_come_before_each_members_own(toy):
                     "aggregate: stages.toy_study:aggregate\n")
     with pytest.raises(PipelineError, match="'common' must be a list of overrides"):
         load_study(toy, "shared")
+
+
+def test_a_subset_of_members_is_its_own_partial_study(toy, calls):
+    result, _ = _run(toy, only=["s2"])
+    assert result.status == "ran" and result.name == f"{STUDY}-partial" and result.members == {"s2": 0}
+    assert calls(toy).count("make_numbers") == 1  # s1 did not run
+    rows = json.loads((toy / f"reports/study/{STUDY}-partial/members.json").read_text())
+    assert [r["member"] for r in rows] == ["s2"]
+    assert not (toy / f"reports/study/{STUDY}").exists()  # the whole study's folder is not written
+    whole, _ = _run(toy, only=["s2", "s1"])  # every member: the study itself
+    assert whole.name == STUDY and calls(toy).count("make_numbers") == 2
+    with pytest.raises(PipelineError, match="unknown member.*s9"):
+        _run(toy, only=["s9"])
