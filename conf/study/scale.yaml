@@ -1,12 +1,12 @@
 # The data-scale curve (`singer study scale`): is behavioural cloning's failure a data problem?
 # bc@plain, bc@centroid and dagger@centroid trained at 12, 36 and 110 RRT* branches per target (110 is the
 # paper's count), three seeds each, and flown on the same seen starts. One planner tree per target
-# (rrt_iterations 8000 at every point, enough for 110 branches), so the branch sets are nested: farthest-point
+# (rrt_iterations 16000 at every point: 8000 leaves one target 87 candidates, short of 110), so the branch sets are nested: farthest-point
 # order picks the same first 12 at every point, and the seen starts come from those 12 (evaluate.seen_branches).
 # The unseen launches keep 0.5 m from every training branch, so they differ between points.
 # Left out: the search/verify variant, failure collection and IQL, and dagger@plain (not on the curve).
 # Cost on 2 cores: see the README; every member is cached, so an interrupted study resumes.
-common: [expert.rrt_iterations=8000, evaluate.seen_branches=12, "engine.skip=[search,failures,dagger@plain]"]
+common: [expert.rrt_iterations=16000, evaluate.seen_branches=12, "engine.skip=[search,failures,dagger@plain]"]
 members:
   b12_s0: [seed=0, expert.nbranches=12]
   b36_s0: [seed=0, expert.nbranches=36]
