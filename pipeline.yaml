@@ -110,7 +110,8 @@ stages:
   report:
     run: stages.report:run
     publish: reports/latest     # the engine copies the outputs here after every run, cached or not
-    params: [report, camera, perception.eval_backend, verify.search.yaw_rate_rps]
+    params: [report, camera, perception.eval_backend, verify.search.yaw_rate_rps, expert.nbranches, iql.steps_full,
+             iql.steps_head]
     deps: [evaluate.episodes, dagger@plain.rounds?, dagger@centroid.rounds?,
            bc@plain.curves?, bc@centroid.curves?, scene.ply, scene.meta, scene.field,
            heatmaps.heatmaps, augment.samples, perception_train.metrics,

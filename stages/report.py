@@ -110,6 +110,7 @@ def run(ctx):
              f"{metrics.get('distractor_frames', 0)} distractor-only frames, miss rate {_fmt(metrics.get('miss_rate'))}."]
     text = build_report(episodes=episodes, rounds=rounds, curves=curves, sources=sources,
                         figures={name: ctx.output(name).name for name in FIGURES}, best_policy=best, notes=notes)
+    text += _limits_section(ctx)
     flights = episode_table.drop_columns(["traj_pos_m"]).to_pylist()
     if any(f["policy"] == "dagger@verify" for f in flights):
         search = sample_episodes(episode_table, policy="dagger@verify", regime="search")
@@ -118,6 +119,22 @@ def run(ctx):
         plot_placeholder(ctx.output("search_tracks"), "search tracks: dagger@verify was left out of this run")
     ctx.output("report").write_text(text)
     ctx.summary.update(best_policy=best, episodes=len(episodes))
+
+
+def _limits_section(ctx) -> str:
+    """What one run of this profile cannot answer, and the study that does."""
+    n = int(ctx.cfg.expert.nbranches)
+    full, head = int(ctx.cfg.iql.steps_full), int(ctx.cfg.iql.steps_head)
+    return ("\n## What this run cannot show\n\n"
+            f"- **Claims across seeds.** This is one seed ({ctx.seed}); a paired test here holds within it. "
+            "`make study` (`singer study`) flies seeds 0, 1 and 2 and writes \"X beats Y\" only where an exact McNemar "
+            "test on the paired starts gives p < 0.05 and the direction holds in a majority of seeds.\n"
+            f"- **Whether BC's failure is a data problem.** BC here trains on {n} RRT* branches per target; the "
+            "paper trains on 110. `singer study scale` trains bc@plain, bc@centroid and dagger@centroid at 12, 36 "
+            "and 110 branches over three seeds and flies them on the same seen starts.\n"
+            f"- **IQL at the paper's budget.** IQL here trains {full:,} (full actor) / {head:,} (output layer) steps; "
+            "the paper 100,000 / 10,000. `singer study iql_budget` trains both budgets on the same offline data and "
+            "flies them on the same held-out hard starts.\n")
 
 
 def _verification_section(ctx, flights, search, occ, extent, targets, sources) -> str:
