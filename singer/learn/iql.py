@@ -136,8 +136,10 @@ def _last_linear(module: nn.Module) -> nn.Linear:
 
 @torch.no_grad()
 def _soft_update(target: nn.Module, source: nn.Module, tau: float) -> None:
-    for t, s in zip(target.parameters(), source.parameters()):
-        t.mul_(1.0 - tau).add_(s, alpha=tau)
+    # One fused call per op over all tensors: the same bits as a loop of mul_/add_, less Python.
+    targets = list(target.parameters())
+    torch._foreach_mul_(targets, 1.0 - tau)
+    torch._foreach_add_(targets, list(source.parameters()), alpha=tau)
 
 
 def train_iql(
@@ -184,9 +186,12 @@ def train_iql(
             target = copy.deepcopy(critics)
             for p in target.parameters():
                 p.requires_grad_(False)
-            v_opt = torch.optim.Adam(critics.v.parameters(), lr=cfg.lr)
-            q_opt = torch.optim.Adam(list(critics.q1.parameters()) + list(critics.q2.parameters()), lr=cfg.lr)
-            a_opt = torch.optim.Adam(trainable, lr=cfg.lr)
+            # foreach: Adam's multi-tensor path, bitwise equal to the per-tensor loop here and faster
+            # (the step is a few small MLPs, where Python overhead is a fair share).
+            v_opt = torch.optim.Adam(critics.v.parameters(), lr=cfg.lr, foreach=True)
+            q_opt = torch.optim.Adam(list(critics.q1.parameters()) + list(critics.q2.parameters()), lr=cfg.lr,
+                                     foreach=True)
+            a_opt = torch.optim.Adam(trainable, lr=cfg.lr, foreach=True)
             gen = torch.Generator().manual_seed(int(seed))  # CPU: the same indices on any device
             actor_head.train()
             for step in range(1, cfg.steps + 1):
