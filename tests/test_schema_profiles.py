@@ -37,7 +37,7 @@ def test_every_group_combination_validates(profile):
 def test_the_pipeline_names_the_schema_and_the_engine_group_exists():
     assert load_spec(ROOT, check_imports=False).schema == "singer.schema:Config"
     config = compose_config(ROOT / "conf", [])
-    assert config["engine"] == {"strict_env": False, "jobs": 1}
+    assert config["engine"] == {"strict_env": False, "jobs": 1, "skip": []}
 
 
 def test_foreach_variants_validate():
