@@ -97,14 +97,14 @@ stages:
              expert.clearance_m, verify.threshold, verify.consecutive, verify.search_per_object,
              verify.distractor_per_object, verify.absent_per_query]
     files: [perception.clipseg.path]  # CLIPSeg weights folder, when perception=clipseg
-    # `?`: optional, so `engine.skip` can leave policies out (each one present is flown; the hard
-    # regimes need failures.hard, the verification regimes dagger@verify).
     deps: [scene.ply, scene.meta, scene.field, expert.trajectories, expert.launches,
-           failures.hard?, perception_train.weights, perception_train.config, perception_train.embeddings,
-           bc@plain.weights?, bc@plain.config?, bc@centroid.weights?, bc@centroid.config?,
-           dagger@plain.weights?, dagger@plain.config?, dagger@centroid.weights?, dagger@centroid.config?,
-           iql@full.weights?, iql@full.config?, iql@head.weights?, iql@head.config?,
-           dagger@verify.weights?, dagger@verify.config?]
+           perception_train.weights, perception_train.config, perception_train.embeddings]
+    # Inputs it can run without, so `engine.skip` can leave policies out: each one present is flown;
+    # the hard regimes need failures.hard, the verification regimes dagger@verify.
+    optional_deps: [failures.hard, bc@plain.weights, bc@plain.config, bc@centroid.weights, bc@centroid.config,
+                    dagger@plain.weights, dagger@plain.config, dagger@centroid.weights, dagger@centroid.config,
+                    iql@full.weights, iql@full.config, iql@head.weights, iql@head.config,
+                    dagger@verify.weights, dagger@verify.config]
     outs: {episodes: episodes.parquet, mcap: eval.mcap}
 
   report:
@@ -112,10 +112,10 @@ stages:
     publish: reports/latest     # the engine copies the outputs here after every run, cached or not
     params: [report, camera, perception.eval_backend, verify.search.yaw_rate_rps, expert.nbranches, iql.steps_full,
              iql.steps_head]
-    deps: [evaluate.episodes, dagger@plain.rounds?, dagger@centroid.rounds?,
-           bc@plain.curves?, bc@centroid.curves?, scene.ply, scene.meta, scene.field,
-           heatmaps.heatmaps, augment.samples, perception_train.metrics,
-           dagger@centroid.weights?, iql@full.weights?, iql@head.weights?]
+    deps: [evaluate.episodes, scene.ply, scene.meta, scene.field, heatmaps.heatmaps, augment.samples,
+           perception_train.metrics]
+    optional_deps: [dagger@plain.rounds, dagger@centroid.rounds, bc@plain.curves, bc@centroid.curves,
+                    dagger@centroid.weights, iql@full.weights, iql@head.weights]
     outs: {report: report.md, outcomes: outcomes.png, dagger_curve: dagger_curve.png,
            trajectories: trajectories.png, heatmaps: heatmaps.png, failures: failures.png,
            bc_loss: bc_loss.png, search_tracks: search_tracks.png}

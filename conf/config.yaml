@@ -13,7 +13,7 @@ engine:
   strict_env: false         # true: third-party package versions the stage imports enter its cache key
   jobs: 1                   # stages run at once: independent ones (bc@plain, bc@centroid) in child processes
   skip: []                  # stages to leave out, e.g. [search, failures]: a stage needing a left-out stage's output
-                            # is left out too, unless pipeline.yaml marks that dep optional (`?`); keys unchanged
+                            # is left out too, unless pipeline.yaml lists that dep in `optional_deps`; keys unchanged
 
 collision:
   voxel_m: 0.05

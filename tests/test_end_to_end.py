@@ -33,7 +33,7 @@ def pipeline_stages(project: Path) -> dict[str, set[str]]:
             producers = set()
             entry = (body.get("foreach") or {}).get(variant) if variant and isinstance(body.get("foreach"), dict) else None
             own = entry.get("deps", []) if isinstance(entry, dict) and "set" in entry else []  # a variant's own deps
-            for dep in body.get("deps", []) + own:
+            for dep in body.get("deps", []) + body.get("optional_deps", []) + own:
                 producer = dep.replace("__VARIANT__", variant or "").rsplit(".", 1)[0]
                 if producer.endswith("@*"):
                     producers |= {f"{producer[:-2]}@{v}" for v in variants[producer[:-2]]}

@@ -139,7 +139,7 @@ class StageContext:
         return resolved
 
     def has_input(self, dep: str) -> bool:
-        """Whether this run has input `dep`: false for an optional dep (`?`) whose stage was
+        """Whether this run has input `dep`: false for an optional dep (`optional_deps`) whose stage was
         left out (`engine.skip`); asking about a dep the stage never declared is an error."""
         resolved = self._resolve(dep)
         if resolved in self._inputs:

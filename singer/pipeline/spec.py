@@ -11,9 +11,10 @@ Shape (keys other than these are an error, so a typo never silently disables som
         files: [dotted.path, ...]   # optional: params whose values name files or folders; their
                                     # content hashes enter the key (a folder: its sorted tree)
         deps: [stage.out, ...]      # `stage@variant.out`; `${variant}` = this variant;
-                                    # `stage@*.out` = that output of every variant;
-                                    # a trailing `?` marks a dep optional: when its stage is
-                                    # left out (`engine.skip`), the stage runs without it
+                                    # `stage@*.out` = that output of every variant
+        optional_deps: [stage.out]  # optional: inputs the stage can run without; when
+                                    # `engine.skip` leaves their stage out, it runs without
+                                    # them (`ctx.has_input`)
         outs: {name: file.name}     # outputs: name -> file name
         foreach:                    # optional variants: name -> {dotted.key: value} overrides
           small: {model.width: 8}   #   (Hydra override semantics: `+key` adds, groups work)
@@ -46,7 +47,7 @@ import yaml
 
 from singer.pipeline.errors import PipelineError
 
-STAGE_KEYS = {"run", "code", "params", "files", "deps", "outs", "foreach", "desc", "publish"}
+STAGE_KEYS = {"run", "code", "params", "files", "deps", "optional_deps", "outs", "foreach", "desc", "publish"}
 TOP_KEYS = {"stages", "schema"}
 NAME_RE = re.compile(r"^[A-Za-z_][A-Za-z0-9_\-]*$")
 RUN_RE = re.compile(r"^[A-Za-z_][\w.]*:[A-Za-z_]\w*$")
@@ -105,7 +106,7 @@ class Stage:
     overrides: dict[str, Any] = field(default_factory=dict)
     desc: str | None = None
     publish: str | None = None  # project-relative folder the outputs are copied to after a run
-    optional: list[str] = field(default_factory=list)  # resolved deps marked `?` in pipeline.yaml
+    optional: list[str] = field(default_factory=list)  # resolved deps from `optional_deps`
     declared: list[str] = field(default_factory=list)  # every resolved dep as written, before `without`
 
     @property
@@ -130,7 +131,7 @@ class PipelineSpec:
     def without(self, names: list[str]) -> "PipelineSpec":
         """This pipeline with the stages `names` left out ('train' = every variant). A stage
         that needs an output of a left-out stage is left out too, unless that dep is optional
-        (`?`): then it runs without it, and its key says so (the input is not in it)."""
+        (`optional_deps`): then it runs without it, and its key says so (the input is not in it)."""
         if not names:
             return self
         skip: dict[str, str] = {}
@@ -258,6 +259,10 @@ def load_spec(project: Path, check_imports: bool = True) -> PipelineSpec:
                 raise _fail(base, f"`files` entry '{dotted}' is outside the stage's params ({', '.join(params) or 'none'}), "
                                   f"so the stage could not read it")
         deps = _str_list(base, "deps", body.get("deps"))
+        optional_deps = _str_list(base, "optional_deps", body.get("optional_deps"))
+        both = sorted(set(deps) & set(optional_deps))
+        if both:
+            raise _fail(base, f"{', '.join(both)} listed in both `deps` and `optional_deps`")
         outs = body.get("outs") or {}
         if not isinstance(outs, dict) or not all(isinstance(k, str) and isinstance(v, str) for k, v in outs.items()):
             raise _fail(base, f"`outs` must map output names to file names, got {outs!r}")
@@ -297,7 +302,7 @@ def load_spec(project: Path, check_imports: bool = True) -> PipelineSpec:
                 if not isinstance(overrides, dict) or not all(isinstance(k, str) for k in overrides):
                     raise _fail(f"{base}@{variant}", f"overrides must be a mapping of dotted keys, got {overrides!r}")
                 variants[variant] = overrides
-        elif any("${variant}" in d for d in deps):
+        elif any("${variant}" in d for d in deps + optional_deps):
             raise _fail(base, "`${variant}` in deps, but the stage has no `foreach`")
         desc = body.get("desc")
         if desc is not None and not isinstance(desc, str):
@@ -314,7 +319,8 @@ def load_spec(project: Path, check_imports: bool = True) -> PipelineSpec:
                 raise _fail(base, "`publish` cannot be used with `foreach`")
         if check_imports:
             _check_run_target(project, base, run)
-        definitions[base] = dict(run=run, code=code, params=params, files=files, deps=deps, outs=outs, variants=variants, desc=desc,
+        definitions[base] = dict(run=run, code=code, params=params, files=files, deps=deps, optional_deps=optional_deps,
+                                 outs=outs, variants=variants, desc=desc,
                                  publish=publish, variant_deps=variant_deps if variants is not None else {},
                                  variant_params=variant_params if variants is not None else {})
 
@@ -329,15 +335,15 @@ def load_spec(project: Path, check_imports: bool = True) -> PipelineSpec:
             resolved: list[str] = []
             templates: dict[str, str] = {}
             optional: list[str] = []
-            for template in d["deps"] + (d["variant_deps"].get(variant, []) if variant else []):
-                is_optional = template.endswith("?")
-                template = template[:-1] if is_optional else template
+            required = d["deps"] + (d["variant_deps"].get(variant, []) if variant else [])
+            for index, template in enumerate(required + d["optional_deps"]):
+                is_optional = index >= len(required)
                 dep = template.replace("${variant}", variant) if variant else template
                 for one in _expand_dep(name, dep, definitions, bases):
                     if one not in resolved:
                         resolved.append(one)
-                    if is_optional and one not in optional:
-                        optional.append(one)
+                        if is_optional:  # a dep also required (through another template) stays required
+                            optional.append(one)
                     templates.setdefault(template, one)
             expanded[name] = Stage(
                 name=name,

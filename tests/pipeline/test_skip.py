@@ -1,4 +1,4 @@
-"""`engine.skip` and optional deps (`?`): leaving stages out of a run, on the toy project."""
+"""`engine.skip` and `optional_deps`: leaving stages out of a run, on the toy project."""
 
 from __future__ import annotations
 
@@ -16,7 +16,7 @@ def _optional_compare(toy):
     path = toy / "pipeline.yaml"
     text = path.read_text()
     assert "deps: [evaluate@*.score]" in text
-    path.write_text(text.replace("deps: [evaluate@*.score]", "deps: [evaluate@*.score?]"))
+    path.write_text(text.replace("deps: [evaluate@*.score]", "optional_deps: [evaluate@*.score]"))
 
 
 def test_leaving_a_stage_out_leaves_out_what_needs_it(toy):
@@ -96,3 +96,11 @@ def test_cli_dry_run_and_status_list_what_is_left_out(toy, singer):
     assert "compare" in status and "left-out" in status
     bad = singer(toy, "run", "+engine.skip=[nope]")
     assert bad.returncode == 2 and "engine.skip names unknown stage 'nope'" in bad.stderr
+
+
+def test_a_dep_cannot_be_both_required_and_optional(toy):
+    path = toy / "pipeline.yaml"
+    path.write_text(path.read_text().replace("deps: [evaluate@*.score]",
+                                             "deps: [evaluate@*.score]\n    optional_deps: [evaluate@*.score]"))
+    with pytest.raises(PipelineError, match="listed in both `deps` and `optional_deps`"):
+        load_spec(toy, check_imports=False)
