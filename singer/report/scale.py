@@ -141,18 +141,19 @@ def aggregate(ctx) -> None:
     ctx.output("curve.json").write_text(json.dumps(rows, indent=1, sort_keys=True))
     ctx.output("comparisons.json").write_text(json.dumps(tests, indent=1, sort_keys=True))
     _figure(ctx.output("scale_curve.png"), rows, str(params.get("x_label", x_key)), regime=str(params.get("regime", "seen")))
-    ctx.output("report.md").write_text(_markdown(ctx, rows, tests, points, x_key, perception))
+    ctx.output("report.md").write_text(_markdown(ctx, rows, tests, points, x_key, perception, stratum_key))
     ctx.summary.update(members=len(ctx.members), points=sorted({x for x, _ in points.values()}), rows=len(rows),
                        significant=sum(t["significant"] for t in tests))
 
 
-def _markdown(ctx, rows, tests, points, x_key: str, perception: str) -> str:
+def _markdown(ctx, rows, tests, points, x_key: str, perception: str, stratum_key: str = "seed") -> str:
     xs = sorted({x for x, _ in points.values()})
     lines = [f"# Scale study `{ctx.name}`", "",
              f"{len(ctx.members)} members at {len(xs)} values of `{x_key}` ({', '.join(_x_text(x) for x in xs)}); "
              f"heatmaps: {perception}. Members:", ""]
     for m in ctx.members:
-        lines.append(f"- `{m}` ({x_key} = {_x_text(points[m][0])}, {points[m][1]}): `{' '.join(ctx.overrides[m])}`")
+        lines.append(f"- `{m}` ({x_key} = {_x_text(points[m][0])}, {stratum_key} {points[m][1]}): "
+                     f"`{' '.join(ctx.overrides[m])}`")
     lines += ["", "## Success and collision against the scale", "",
               "Pooled over the members at each point, with Wilson 95 % intervals; the mean over members has a bootstrap "
               "95 % interval that resamples flights within each member.", "",
@@ -160,7 +161,7 @@ def _markdown(ctx, rows, tests, points, x_key: str, perception: str) -> str:
               "mean over members % [95 % CI] | collision % [95 % CI] |",
               "|---|---|---|---|---|---|---|"]
     for r in rows:
-        per = ", ".join(f"{k}: {v[0]}/{v[1]}" for k, v in sorted(r["per_stratum"].items()))
+        per = ", ".join(f"{stratum_key} {k}: {v[0]}/{v[1]}" for k, v in sorted(r["per_stratum"].items()))
         lines.append(f"| {r['policy']} | {r['regime']} | {_x_text(r['x'])} | {per} | {_pct(r['success'])} "
                      f"[{_pct(r['success_ci'][0])}, {_pct(r['success_ci'][1])}] | {_pct(r['mean'])} "
                      f"[{_pct(r['mean_ci'][0])}, {_pct(r['mean_ci'][1])}] | {_pct(r['collision'])} "
