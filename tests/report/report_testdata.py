@@ -81,3 +81,24 @@ def make_curves():
     return pa.Table.from_pylist(rows)
 
 
+
+
+class StudyCtx:
+    """What `singer study` hands an aggregate (`singer.pipeline.study.StudyContext`), over
+    episode tables written by a test: {member: path}; overrides default to seed=<index>."""
+
+    def __init__(self, tmp_path, inputs, params, overrides=None, name="t"):
+        import logging
+
+        self.name, self.params, self.members = name, params, list(inputs)
+        self.overrides = overrides or {m: [f"seed={i}"] for i, m in enumerate(inputs)}
+        self._inputs, self._dir = inputs, tmp_path / "out"
+        self._dir.mkdir()
+        self.log, self.summary = logging.getLogger(name), {}
+
+    def input(self, member, dep):
+        assert dep == "evaluate.episodes"
+        return self._inputs[member]
+
+    def output(self, name):
+        return self._dir / name

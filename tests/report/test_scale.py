@@ -2,11 +2,11 @@
 paired tests at each point and across points, and the smallest significant point."""
 
 import json
-import logging
 
 import pyarrow as pa
 import pyarrow.parquet as pq
 import pytest
+from report_testdata import StudyCtx
 
 from singer.report.scale import aggregate, member_points, override_value
 from singer.report.stats import mcnemar_exact
@@ -21,22 +21,6 @@ def _episodes(path, flights):
             cols[key].append(value)
     pq.write_table(pa.table(cols), str(path))
     return path
-
-
-class _Ctx:
-    def __init__(self, tmp_path, inputs, overrides, params):
-        self.name, self.params, self.members = "scale", params, list(inputs)
-        self.overrides = overrides
-        self._inputs, self._dir = inputs, tmp_path / "out"
-        self._dir.mkdir()
-        self.log, self.summary = logging.getLogger("t"), {}
-
-    def input(self, member, dep):
-        assert dep == "evaluate.episodes"
-        return self._inputs[member]
-
-    def output(self, name):
-        return self._dir / name
 
 
 def test_override_value_takes_the_last_setting_with_or_without_plus():
@@ -70,7 +54,7 @@ def test_the_curve_pools_seeds_per_point_and_tests_pairs(tmp_path):
         overrides[member] = ["evaluate.seen_branches=12", f"seed={seed}", f"expert.nbranches={x}"]
     params = {"x": "expert.nbranches", "stratum": "seed", "comparisons": [["bc@centroid", "bc@plain", "seen"]],
               "trend": [["bc@centroid", "seen"]], "bootstrap_resamples": 200}
-    ctx = _Ctx(tmp_path, inputs, overrides, params)
+    ctx = StudyCtx(tmp_path, inputs, params, overrides, name="scale")
     aggregate(ctx)
     rows = json.loads(ctx.output("curve.json").read_text())
     row = next(r for r in rows if (r["policy"], r["x"]) == ("bc@centroid", 36))
@@ -101,6 +85,6 @@ def test_the_curve_pools_seeds_per_point_and_tests_pairs(tmp_path):
 def test_no_significant_point_is_said_plainly(tmp_path):
     inputs = {m: _episodes(tmp_path / f"{m}.parquet", _member(1, 1)) for m in ("a", "b")}
     overrides = {"a": ["expert.nbranches=12", "seed=0"], "b": ["expert.nbranches=36", "seed=0"]}
-    ctx = _Ctx(tmp_path, inputs, overrides, {"comparisons": [["bc@centroid", "bc@plain", "seen"]]})
+    ctx = StudyCtx(tmp_path, inputs, {"comparisons": [["bc@centroid", "bc@plain", "seen"]]}, overrides)
     aggregate(ctx)
     assert "bc@centroid beats bc@plain on seen at none of the points measured" in ctx.output("report.md").read_text()

@@ -1,11 +1,11 @@
 """The study aggregate on constructed episode tables (the shape the evaluate stage writes)."""
 
 import json
-import logging
 
 import pyarrow as pa
 import pyarrow.parquet as pq
 import pytest
+from report_testdata import StudyCtx
 
 from singer.report.study import aggregate, load_outcomes
 
@@ -26,22 +26,6 @@ def _episodes(path, flights):
         cols[key].append(value)
     pq.write_table(pa.table(cols), str(path))
     return path
-
-
-class _Ctx:
-    def __init__(self, tmp_path, inputs, params):
-        self.name, self.params, self.members = "t", params, list(inputs)
-        self.overrides = {m: [f"seed={i}"] for i, m in enumerate(inputs)}
-        self._inputs, self._dir = inputs, tmp_path / "out"
-        self._dir.mkdir()
-        self.log, self.summary = logging.getLogger("t"), {}
-
-    def input(self, member, dep):
-        assert dep == "evaluate.episodes"
-        return self._inputs[member]
-
-    def output(self, name):
-        return self._dir / name
 
 
 def _member(dagger, bc):
@@ -66,7 +50,7 @@ def test_aggregate_tables_intervals_and_tests(tmp_path):
     m0 = _member([True] * 7 + [False] * 3, [True, True] + [False] * 8)
     m1 = _member([True] * 5 + [False] * 5, [True, False, True] + [False] * 6 + [True])
     inputs = {"m0": _episodes(tmp_path / "m0.parquet", m0), "m1": _episodes(tmp_path / "m1.parquet", m1)}
-    ctx = _Ctx(tmp_path, inputs, {"comparisons": [["dagger", "bc", "seen"], ["bc", "nosuch", "seen"]]})
+    ctx = StudyCtx(tmp_path, inputs, {"comparisons": [["dagger", "bc", "seen"], ["bc", "nosuch", "seen"]]})
     aggregate(ctx)
     rows = {(r["policy"], r["regime"]): r for r in json.loads(ctx.output("variants.json").read_text())}
     dagger = rows[("dagger", "seen")]
@@ -89,7 +73,7 @@ def test_aggregate_tables_intervals_and_tests(tmp_path):
     # Ahead in one member only (m1 reversed): the same kind of counts, no claim.
     m1_rev = _member([True, False, True] + [False] * 6 + [True], [True] * 5 + [False] * 5)
     inputs["m1"] = _episodes(tmp_path / "m1r.parquet", m1_rev)
-    other = _Ctx(tmp_path / "again", inputs, {"comparisons": [["dagger", "bc", "seen"]]}) if (tmp_path / "again").mkdir() is None else None
+    other = StudyCtx(tmp_path / "again", inputs, {"comparisons": [["dagger", "bc", "seen"]]}) if (tmp_path / "again").mkdir() is None else None
     aggregate(other)
     c = json.loads(other.output("comparisons.json").read_text())[0]
     assert (c["seeds_ahead"], c["seeds_behind"]) == (1, 1) and not c["significant"]
