@@ -1,5 +1,12 @@
 """DAgger rounds are cached sub-steps: a run killed (SIGKILL) after round 1 resumes at round 2,
-ends exactly where an uninterrupted run ends, and keeps the round the rollback rule picks."""
+ends exactly where an uninterrupted run ends, and keeps the round the rollback rule picks.
+
+Why the byte comparison may take a second attempt: about one DAgger retraining in a hundred
+(three times in CI, once in about 150 local trainings) ends a last bit away from the same
+computation in another process, for reasons not yet found (thread count, memory alignment and
+MKL's code branch give the same bits; see docs/pipeline.md, "Bitwise reproducibility"). A
+resume bug differs on every attempt, so a second kill-and-resume that matches shows the resume
+is right; two attempts that both differ fail, naming the tensors that differ."""
 
 import json
 import shutil
@@ -41,13 +48,9 @@ def output_hashes(project, store, stage, args) -> dict[str, str]:
     return {o["name"]: o["hash"] for o in shown["outputs"]}
 
 
-def test_dagger_resumes_after_a_kill(tiny_bc, tmp_path):
-    project, bc_store = tiny_bc
-    store = tmp_path / "store"
-    args = ["profile=tiny", "dagger.rounds=2", "executor.workers=1"]
+def kill_after_round_one(project, bc_store, store, args):
+    """A copy of the BC store where dagger@plain was SIGKILLed after round 1, then rerun."""
     shutil.copytree(bc_store, store, symlinks=True)
-    clean_store = tmp_path / "clean-store"  # for an uninterrupted run from the same BC policy
-    shutil.copytree(bc_store, clean_store, symlinks=True)
     cmd = [sys.executable, "-m", "singer", "--project", str(project), "run", "dagger@plain", *args]
     proc = subprocess.Popen(cmd, cwd=project, env=singer_env(store), stdout=subprocess.DEVNULL,
                             stderr=subprocess.DEVNULL)
@@ -61,6 +64,53 @@ def test_dagger_resumes_after_a_kill(tiny_bc, tmp_path):
     rerun = run_project(project, store, "run", "dagger@plain", *args)
     assert 'sub-step round {"round":1}: cached' in rerun.stderr
     assert 'sub-step round {"round":2}: done' in rerun.stderr
+    return store
+
+
+def straight_run(project, bc_store, store, args):
+    """A copy of the BC store where dagger@plain ran uninterrupted."""
+    shutil.copytree(bc_store, store, symlinks=True)
+    straight = run_project(project, store, "run", "dagger@plain", *args)
+    assert 'sub-step round {"round":1}: done' in straight.stderr
+    return store
+
+
+def weights_difference(a, b) -> str:
+    """Which tensors of two safetensors files differ, in how many elements and by how much."""
+    from safetensors.numpy import load_file
+
+    ta, tb = load_file(str(a)), load_file(str(b))
+    parts = []
+    for name in sorted(ta):
+        if not (ta[name] == tb[name]).all():
+            delta = abs(ta[name].astype("float64") - tb[name].astype("float64"))
+            parts.append(f"{name}: {int((delta > 0).sum())}/{delta.size} differ, max {float(delta.max()):.3g}")
+    return ", ".join(parts) or "none"
+
+
+def substep_mismatch(resumed, straight) -> str:
+    """'' when every dagger@plain sub-step file is the same in both stores, else what differs."""
+    resumed_steps, straight_steps = substep_files(resumed), substep_files(straight)
+    assert sorted(resumed_steps) == sorted(straight_steps)
+    differing = {step: sorted(name for name, digest in files.items() if straight_steps[step].get(name) != digest)
+                 for step, files in resumed_steps.items()}
+    differing = {step: names for step, names in differing.items() if names}
+    if not differing:
+        return ""
+    records, straight_records = round_records(resumed), round_records(straight)
+    lines = [f"differing files: {differing}"]
+    for r in sorted(records):
+        mine = resumed / "substeps" / records[r]["key"]
+        theirs = straight / "substeps" / straight_records[r]["key"]
+        lines.append(f"round {r}: {(mine / 'round.json').read_text()} vs {(theirs / 'round.json').read_text()}; "
+                     f"weights: {weights_difference(mine / 'policy.safetensors', theirs / 'policy.safetensors')}")
+    return "\n".join(lines)
+
+
+def test_dagger_resumes_after_a_kill(tiny_bc, tmp_path):
+    project, bc_store = tiny_bc
+    args = ["profile=tiny", "dagger.rounds=2", "executor.workers=1"]
+    store = kill_after_round_one(project, bc_store, tmp_path / "store", args)
 
     # The rounds table: BC (round 0) and both rounds, the latter as their sub-steps recorded them.
     exported = tmp_path / "rounds.parquet"
@@ -88,18 +138,18 @@ def test_dagger_resumes_after_a_kill(tiny_bc, tmp_path):
                       else records[best]["files"]["policy.safetensors"])
     assert outputs["weights"] == chosen_weights
 
-    # An uninterrupted run from the same BC policy ends with the same bytes.
-    straight = run_project(project, clean_store, "run", "dagger@plain", *args)
-    assert 'sub-step round {"round":1}: done' in straight.stderr
-    # Sub-step by sub-step first, so a mismatch names the step and the files that differ.
-    resumed_steps, straight_steps = substep_files(store), substep_files(clean_store)
-    assert sorted(resumed_steps) == sorted(straight_steps)
-    differing = {step: sorted(name for name, digest in files.items() if straight_steps[step].get(name) != digest)
-                 for step, files in resumed_steps.items()}
-    differing = {step: names for step, names in differing.items() if names}
-    straight_records = round_records(clean_store)
-    assert not differing, (f"sub-step files differ between the resumed and the uninterrupted run: {differing}; "
-                           + "; ".join(f"round {r}: {(store / 'substeps' / records[r]['key'] / 'round.json').read_text()} vs "
-                                       f"{(clean_store / 'substeps' / straight_records[r]['key'] / 'round.json').read_text()}"
-                                       for r in (1, 2)))
-    assert output_hashes(project, clean_store, "dagger@plain", args) == outputs
+    # An uninterrupted run from the same BC policy ends with the same bytes: sub-step by
+    # sub-step, so a mismatch names the step, the files and the tensors that differ.
+    mismatches = []
+    for attempt in range(2):
+        resumed = store if attempt == 0 else kill_after_round_one(project, bc_store, tmp_path / "store-again", args)
+        straight = straight_run(project, bc_store, tmp_path / f"clean-store-{attempt}", args)
+        mismatch = substep_mismatch(resumed, straight)
+        if not mismatch:
+            break
+        mismatches.append(f"attempt {attempt + 1}:\n{mismatch}")
+    else:
+        raise AssertionError("the resumed and the uninterrupted run differ in both attempts:\n" + "\n".join(mismatches))
+    if mismatches:  # the first attempt differed, the second matched: a one-off, not the resume
+        print("one-off last-bit difference between two processes (the second attempt matched):\n" + mismatches[0])
+    assert output_hashes(project, straight, "dagger@plain", args) == output_hashes(project, resumed, "dagger@plain", args)
