@@ -4,6 +4,7 @@
     singer status [STAGE ...] [OVERRIDE ...] [--json]
     singer lineage TARGET [OVERRIDE ...] [--json | --dot]
     singer show TARGET [OVERRIDE ...] [--json]
+    singer reproduce STAGE [OVERRIDE ...] [--keep] [--json]
     singer verify [--json]
     singer gc [--dry-run] [--keep N] [--json]
     singer export TARGET PATH [OVERRIDE ...]
@@ -12,7 +13,8 @@
 
 `--project DIR` (default: the current directory) works before or after the verb. An argument
 with `=` (or starting with `~`) is a Hydra override; anything else is a stage target.
-Exit codes: 0 success, 1 a stage failed (or verify found corruption), 2 bad input.
+Exit codes: 0 success, 1 a stage failed (or verify found corruption, or reproduce found
+different bytes), 2 bad input.
 
 Importing this module imports no heavy library: Hydra only when a config must be composed,
 pyarrow/mcap only in `show`.
@@ -215,6 +217,27 @@ def cmd_export(args) -> int:
     return 0
 
 
+# ---- reproduce ---------------------------------------------------------------------------
+def cmd_reproduce(args) -> int:
+    from singer.pipeline.engine import Project
+    from singer.pipeline.reproduce import format_text, reproduce
+
+    targets, overrides = _split(args.items)
+    if len(targets) != 1:
+        raise PipelineError(f"reproduce takes one stage, got {len(targets)}: {' '.join(targets) or '(none)'}")
+    project = Project(_project(args), overrides)
+    try:
+        result = reproduce(project, targets[0], keep=args.keep,
+                           err=(lambda line: None) if args.json else (lambda line: print(line, file=sys.stderr, flush=True)))
+    finally:
+        project.close()
+    if args.json:
+        print(json.dumps(result.to_json(), indent=1))
+    else:
+        print("\n".join(format_text(result)))
+    return 0 if result.identical else 1
+
+
 # ---- verify, gc --------------------------------------------------------------------------
 def _store(args):
     from singer.store import Store
@@ -309,6 +332,13 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("items", nargs="+", metavar="TARGET|OVERRIDE")
     p.add_argument("--json", action="store_true")
     p.set_defaults(func=cmd_show)
+
+    p = sub.add_parser("reproduce", parents=[common],
+                       help="recompute a cached stage (sub-steps too) in a scratch store; compare the bytes")
+    p.add_argument("items", nargs="+", metavar="STAGE|OVERRIDE")
+    p.add_argument("--keep", action="store_true", help="keep the scratch store with the recomputed outputs")
+    p.add_argument("--json", action="store_true")
+    p.set_defaults(func=cmd_reproduce)
 
     p = sub.add_parser("verify", parents=[common], help="re-hash every object; quarantine corrupt ones")
     p.add_argument("--json", action="store_true")

@@ -602,6 +602,7 @@ class Runner:
         self.store = project.store
         self.echo = echo or (lambda line: print(line, flush=True))
         self.err = err or (lambda line: print(line, file=sys.stderr, flush=True))
+        self.publish = True  # copy outputs to `publish` folders (off for a scratch recomputation)
 
     def run(self, targets: list[str] | None = None, force: list[str] | None = None) -> list[StageResult]:
         spec = self.project.spec
@@ -641,7 +642,7 @@ class Runner:
         shutdown_ray()
 
     def _report(self, stage: Stage, result: StageResult) -> None:
-        if stage.publish and result.status in ("ran", "cached"):
+        if self.publish and stage.publish and result.status in ("ran", "cached"):
             self._publish(stage, result)
         self.echo(f"{result.stage}  {result.status}  {result.seconds:.2f}s")
         if result.out_of_space:
