@@ -48,10 +48,11 @@ class Reproduction:
     substeps: list[SubstepComparison]  # only the sub-steps that differ
     substeps_compared: int
     kept: Path | None = None
+    error: str | None = None  # the recomputation failed (the cached run did not): its error
 
     @property
     def identical(self) -> bool:
-        return all(o.identical for o in self.outputs) and not self.substeps
+        return self.error is None and all(o.identical for o in self.outputs) and not self.substeps
 
     def to_json(self) -> dict:
         return {
@@ -61,6 +62,7 @@ class Reproduction:
             "substeps_compared": self.substeps_compared,
             "substeps_differing": [dataclasses.asdict(s) for s in self.substeps],
             "kept": str(self.kept) if self.kept else None,
+            "error": self.error,
         }
 
 
@@ -106,13 +108,15 @@ def reproduce(project, target: str, *, keep: bool = False, echo=None, err=None) 
         runner.publish = False  # the project's publish folders keep showing the cached run
         results = {r.stage: r for r in runner.run([name])}
         result = results[name]
-        if result.status != "ran":
-            raise PipelineError(f"reproduce: stage '{name}' did not run in the scratch store ({result.status}"
-                                + (f": {result.error.strip().splitlines()[-1]}" if result.error else "") + ")")
+        error = None
+        if result.status == "failed":  # e.g. hidden state that makes the stage fail this time
+            error = (result.error or "failed").strip()
+        elif result.status != "ran":
+            raise PipelineError(f"reproduce: stage '{name}' did not run in the scratch store ({result.status})")
         if result.key != reference["key"]:
             raise PipelineError(f"reproduce: the recomputed key {result.key[:12]} is not the cached one "
                                 f"{reference['key'][:12]} (did the project change while it ran?)")
-        outputs = [OutputComparison(out, meta["hash"], result.outputs.get(out))
+        outputs = [OutputComparison(out, meta["hash"], (result.outputs or {}).get(out))
                    for out, meta in sorted(reference["outputs"].items())]
         substeps = []
         keys = list(dict.fromkeys(reference.get("substeps", [])))
@@ -129,7 +133,8 @@ def reproduce(project, target: str, *, keep: bool = False, echo=None, err=None) 
             kept.parent.mkdir(parents=True, exist_ok=True)
             remove_tree(kept)
             scratch_root.rename(kept)
-        return Reproduction(name, reference["key"], time.perf_counter() - started, outputs, substeps, len(keys), kept)
+        return Reproduction(name, reference["key"], time.perf_counter() - started, outputs, substeps, len(keys), kept,
+                            error)
     finally:
         remove_tree(scratch_root)
 
@@ -144,8 +149,15 @@ def format_text(result: Reproduction) -> list[str]:
             lines.append(f"  {out.name}  DIFFERS    cached {out.cached[:12]}, recomputed {(out.recomputed or 'none')[:12]}")
     for step in result.substeps:
         lines.append(f"  sub-step {step.name} {json.dumps(step.identity, sort_keys=True)}: {', '.join(step.differing)} differ")
+    if result.error:
+        lines.append("  the recomputation failed:")
+        lines.extend("    " + line for line in result.error.splitlines()[-12:])
     if result.kept:
         lines.append(f"  the recomputation is kept in {result.kept}")
-    lines.append("reproduced: byte-identical" if result.identical else
-                 "NOT reproduced: the same key gave different bytes (the cache itself is unchanged)")
+    if result.identical:
+        lines.append("reproduced: byte-identical")
+    elif result.error:
+        lines.append("NOT reproduced: the recomputation failed where the cached run succeeded (the cache is unchanged)")
+    else:
+        lines.append("NOT reproduced: the same key gave different bytes (the cache itself is unchanged)")
     return lines

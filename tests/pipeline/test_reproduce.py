@@ -28,6 +28,8 @@ import os
 
 
 def drift(ctx):
+    if os.environ.get("TOY_DRIFT") == "fail":
+        raise RuntimeError("drift was told to fail")
     rows = len(ctx.input("make_numbers.table").read_bytes())
 
     def draw(folder):
@@ -110,6 +112,20 @@ def test_the_cli_exits_1_on_different_bytes_and_names_them(drifting, singer, mon
     assert doc["substeps_differing"] == [{"name": "draw", "identity": {"part": 1}, "differing": ["draw.json"]}]
     text = singer(drifting, "reproduce", "drift", check=1).stdout
     assert "value  DIFFERS" in text and 'sub-step draw {"part": 1}: draw.json differ' in text
+
+
+def test_a_recomputation_that_fails_is_not_a_reproduction(drifting, run_statuses, singer, monkeypatch):
+    monkeypatch.setenv("TOY_DRIFT", "a")
+    run_statuses(drifting, "drift")
+    monkeypatch.setenv("TOY_DRIFT", "fail")
+    result, store = _reproduce(drifting, "drift")
+    assert not result.identical and "drift was told to fail" in result.error
+    assert result.outputs[0].recomputed is None
+    assert not any(store.staging.iterdir())
+    cli = singer(drifting, "reproduce", "drift", check=1)
+    assert "the recomputation failed" in cli.stdout and "drift was told to fail" in cli.stdout
+    monkeypatch.setenv("TOY_DRIFT", "a")
+    assert run_statuses(drifting, "drift")["drift"] == "cached"  # the cached run is still the one
 
 
 def test_publish_folders_keep_the_cached_run(toy, run_statuses):
