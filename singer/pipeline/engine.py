@@ -597,12 +597,13 @@ def _jsonable(value: Any) -> Any:
 class Runner:
     """Runs stages of one Project, printing one line per stage."""
 
-    def __init__(self, project: Project, echo: Callable[[str], None] | None = None, err: Callable[[str], None] | None = None):
+    def __init__(self, project: Project, echo: Callable[[str], None] | None = None, err: Callable[[str], None] | None = None,
+                 publish: bool = True):
         self.project = project
         self.store = project.store
         self.echo = echo or (lambda line: print(line, flush=True))
         self.err = err or (lambda line: print(line, file=sys.stderr, flush=True))
-        self.publish = True  # copy outputs to `publish` folders (off for a scratch recomputation)
+        self.publish = publish  # copy outputs to `publish` folders (off for a scratch recomputation)
 
     def run(self, targets: list[str] | None = None, force: list[str] | None = None) -> list[StageResult]:
         spec = self.project.spec

@@ -104,10 +104,9 @@ def reproduce(project, target: str, *, keep: bool = False, echo=None, err=None) 
             scratch.write_record(row.key, row.record)
         sub_project = Project(project.root, list(project.overrides), store=scratch)
         sub_project.jobs = 1  # in this process, against the scratch store
-        runner = Runner(sub_project, echo=echo or (lambda line: None), err=err or (lambda line: None))
-        runner.publish = False  # the project's publish folders keep showing the cached run
-        results = {r.stage: r for r in runner.run([name])}
-        result = results[name]
+        # publish=False: the project's publish folders keep showing the cached run.
+        runner = Runner(sub_project, echo=echo or (lambda line: None), err=err or (lambda line: None), publish=False)
+        result = {r.stage: r for r in runner.run([name])}[name]
         error = None
         if result.status == "failed":  # e.g. hidden state that makes the stage fail this time
             error = (result.error or "failed").strip()
