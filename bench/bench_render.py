@@ -15,6 +15,12 @@ medians kept, because load only ever adds time.
 Batched rendering (`batch`): `render_states` of B drones in one call at 64x36 with 2
 threads (parallel over frames), ms per frame for B = 1, 8, 32, 64; minimum over repeats.
 Also the mean fraction of the scene's Gaussians a culled frame projects.
+
+Where the time goes (`phases`): the four kernel steps of one frame (cull, project, bin,
+composite) timed one by one on one thread at 64x36, from the views a closed-loop flight
+actually sees: hovering in the seen start region, facing a target across the room. Those
+views see about five times as many Gaussians as the all-round poses above (a wall close up
+hides most of the room), so they are the ones a rollout's render cost follows.
 """
 
 from __future__ import annotations
@@ -206,6 +212,72 @@ def bench_batches(scene: Scene, states: np.ndarray) -> dict:
     }
 
 
+def flight_poses(scene: Scene, count: int = POSES, seed: int = 0) -> np.ndarray:
+    """(count, 10) hovers in the seen start region, each facing a target (cycling over them)."""
+    rng = np.random.default_rng(seed)
+    region = np.asarray(scene.start_regions.get("seen", scene.bounds), dtype=np.float64)
+    states = []
+    for k in range(count):
+        position = rng.uniform(region[0], region[1])
+        target = np.asarray(scene.targets[k % len(scene.targets)].centroid) if scene.targets else position + [1, 0, 0]
+        offset = target - position
+        states.append(frames.hover_state(position, float(math.atan2(offset[1], offset[0]))))
+    return np.stack(states)
+
+
+def bench_phases(scene: Scene, states: np.ndarray) -> dict:
+    """Mean ms per frame of each kernel step (serial builds, one thread) over `states`, at the
+    policy's 64x36, without label weights as in a learned-heatmap rollout; min over repeats."""
+    from singer.sim import _render_kernels as k
+
+    camera = Camera.scaled(*BATCH_RESOLUTION)
+    r = SplatRenderer(scene, camera, threads=1)
+    ci = r.cull_index
+    frame = r.new_frame()
+    no_labels = np.empty((camera.height, camera.width, 0), np.float32)
+    best = {name: math.inf for name in ("cull", "project", "bin", "composite")}
+    counts = {"candidates": 0, "visible": 0, "tile_entries": 0}
+    for _ in range(REPEATS + 1):  # the first pass is the warm-up (JIT cache loads)
+        spent = dict.fromkeys(best, 0.0)
+        counts = dict.fromkeys(counts, 0)
+        for state in states:
+            cam_pos, r_wc = frames.camera_pose(state)
+            r_cw = np.ascontiguousarray(r_wc.T)
+            sl = r._slots
+            t0 = time.perf_counter()
+            n = k.cull_frame(r_cw, cam_pos, r._intrinsics, camera.width, camera.height, r.near, camera.far,
+                             r._tiles_x, r._tiles_y, ci.start, ci.members, ci.centre, ci.half, ci.scale,
+                             sl["bitmap"][0], sl["cands"][0])
+            t1 = time.perf_counter()
+            records, depth, rects, tile_counts = (sl[x][0] for x in ("records", "depth", "rects", "tile_counts"))
+            entries = k.project_gaussians_serial(
+                sl["cands"][0], n, 1, r.means, r.cov3d, r.opacity, r.power_min, r.colors, r.sh, r.sh_degree,
+                r.labels, r_cw, cam_pos, r._intrinsics, camera.width, camera.height, r.near, camera.far,
+                r._tiles_x, r._tiles_y, records, depth, rects, tile_counts)
+            t2 = time.perf_counter()
+            if entries > sl["tile_ids"].shape[1]:
+                r._ensure_slots(1, entries)
+                sl = r._slots
+            visible = k.bin_gaussians(tile_counts, rects, sl["depth_bits"][0], n, r._tiles_x, sl["visible"][0],
+                                      sl["sort_scratch"][0], sl["histogram"][0], sl["tile_offsets"][0],
+                                      sl["tile_cursor"][0], sl["tile_ids"][0])
+            t3 = time.perf_counter()
+            k.composite_tiles_serial(records, sl["tile_offsets"][0], sl["tile_ids"][0], r._tile_order, r._tiles_x,
+                                     r.background, frame.rgb, frame.depth, frame.alpha, no_labels,
+                                     r._tile_scratch, r._row_alive, r._labels_used)
+            t4 = time.perf_counter()
+            for name, seconds in zip(spent, (t1 - t0, t2 - t1, t3 - t2, t4 - t3)):
+                spent[name] += seconds
+            for name, value in zip(counts, (n, visible, entries)):
+                counts[name] += value
+        best = {name: min(best[name], spent[name]) for name in best}
+    frames_n = len(states)
+    ms = {name: round(value / frames_n * 1e3, 3) for name, value in best.items()}
+    return {"resolution": list(BATCH_RESOLUTION), "threads": 1, "poses": "seen region, facing a target",
+            "ms_per_frame": ms, "total_ms_per_frame": round(sum(ms.values()), 3),
+            **{f"mean_{name}": round(value / frames_n, 1) for name, value in counts.items()}}
+
+
 def main() -> dict:
     scene, scene_desc = load_scene()
     states = bench_poses(scene)
@@ -225,6 +297,7 @@ def main() -> dict:
         "cull_identical": all(r["cull_identical"] for r in results.values()),
         "results": results,
         "batch": batch,
+        "phases": bench_phases(scene, flight_poses(scene)),
         "note": "measured on a shared 2-core machine under load: min over repeats of the median "
                 "(one-frame) or of the batch time",
     }
