@@ -23,7 +23,7 @@ stages:
 
   perception_train:
     run: stages.perception_train:run
-    params: [perception, camera]
+    params: [perception, camera, torch_threads]
     deps: [scene.ply, scene.meta, scene.field]
     outs: {weights: segmenter.safetensors, config: segmenter.json, metrics: metrics.json,
            embeddings: text_embeddings.npz}
@@ -53,7 +53,7 @@ stages:
         deps: [search.samples, search.heatmaps]
         params: [verify.arrival_weight]
     run: stages.bc:run
-    params: [bc, policy, camera]
+    params: [bc, policy, camera, torch_threads]
     deps: [augment.samples, heatmaps.heatmaps]
     outs: {weights: policy.safetensors, config: policy.json, curves: curves.parquet}
 
@@ -67,7 +67,7 @@ stages:
         params: [verify.search, verify.threshold, verify.consecutive, verify.search_rollouts_per_round,
                  verify.arrival_weight]
     run: stages.dagger:run
-    params: [dagger, policy, camera, sim, rollout, augment, expert.mpc, perception]
+    params: [dagger, policy, camera, sim, rollout, augment, expert.mpc, perception, torch_threads]
     files: [perception.clipseg.path]  # CLIPSeg weights folder, when perception=clipseg
     deps: [bc@${variant}.weights, bc@${variant}.config, scene.ply, scene.meta, scene.field,
            expert.trajectories, augment.samples, heatmaps.heatmaps,
@@ -87,7 +87,7 @@ stages:
       full: {iql.mode: full}
       head: {iql.mode: head}
     run: stages.iql:run
-    params: [iql]
+    params: [iql, torch_threads]
     deps: [failures.offline, dagger@centroid.weights, dagger@centroid.config]
     outs: {weights: policy.safetensors, config: policy.json, losses: losses.parquet}
 

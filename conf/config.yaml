@@ -8,6 +8,11 @@ defaults:
   - profile: small
 
 seed: 0
+# Torch threads of the training stages (perception_train, bc, dagger, iql). Results repeat for a
+# given count, not across counts (float sums split by thread), so it is in those stages' keys.
+# engine.jobs x torch_threads should not exceed the cores: an oversubscribed OpenMP pool spins
+# (measured 60x slower on 2 cores, OMP_WAIT_POLICY=PASSIVE included).
+torch_threads: 2
 
 engine:
   strict_env: false         # true: third-party package versions the stage imports enter its cache key

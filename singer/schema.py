@@ -282,6 +282,7 @@ class Config:
     """The whole composed config (conf/config.yaml plus its groups and profile)."""
 
     seed: int = _ge(0)
+    torch_threads: int = _ge(1)  # torch threads of the training stages (in their keys: float sums split by thread)
     profile_name: str = field()
     engine: Engine = field()
     collision: Collision = field()

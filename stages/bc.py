@@ -26,7 +26,7 @@ def run(ctx):
     from singer.policy.io import save_policy
     from singer.policy.svnet import SVNet, SVNetConfig
 
-    torch.set_num_threads(2)
+    torch.set_num_threads(int(ctx.cfg.torch_threads))
     cfg = ctx.cfg.bc
     pol = ctx.cfg.policy
     image_size = (int(ctx.cfg.camera.width), int(ctx.cfg.camera.height))

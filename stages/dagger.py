@@ -57,7 +57,7 @@ def run(ctx):
     from singer.learn.data import ParquetSampleStream, read_branch_ids, split_branches
     from singer.policy.io import load_policy, save_policy
 
-    torch.set_num_threads(2)
+    torch.set_num_threads(int(ctx.cfg.torch_threads))
     cfg = ctx.cfg.dagger
     image_size = (int(ctx.cfg.camera.width), int(ctx.cfg.camera.height))
     perception = str(ctx.cfg.perception.eval_backend)

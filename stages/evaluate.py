@@ -26,7 +26,7 @@ from dataclasses import replace
 
 from singer.learn.jobs import job_for, references_by_branch
 from stages.common import derive_seed, load_field, load_scene, rng_for, world_paths, write_table
-from stages.flights import fly, job_base
+from stages.flights import fly_many, job_base
 
 TABLE1 = ["bc@plain", "dagger@plain", "bc@centroid", "dagger@centroid"]
 IQL = ["iql@full", "iql@head"]
@@ -192,8 +192,9 @@ def run(ctx):
                             "collision", "final_distance_m", "steps", "traj_pos_m", "declared", "declared_at_target",
                             "ever_at_target", "path_length_m", "shortest_path_m", "first_in_view_s")}
     logged = []
+    kept_images = [0]  # dagger@centroid flights so far that keep their frames for the MCAP log
 
-    def fly_policy(name, backend, regimes, verification=()):
+    def policy_jobs(name, backend, regimes, verification=()):
         from singer.report.verification import path_length
 
         base = job_base(ctx, backend, ctx.input(f"{name}.weights"), ctx.input(f"{name}.config"))
@@ -202,9 +203,12 @@ def run(ctx):
                             int(cfg.hard_heldout_per_branch), cfg.get("seen_branches"), **fields)
         jobs = [replace(job, extra={"shortest_path_m": path_length(np.asarray(job.ref_x)[:, :3])}) for job in jobs]
         jobs += verification_jobs(base, refs["train"], list(verification), ctx.seed, **fields)
-        jobs = [replace(job, keep_images=len(logged) + i < int(cfg.mcap_episodes) and name == "dagger@centroid")
+        jobs = [replace(job, keep_images=kept_images[0] + i < int(cfg.mcap_episodes) and name == "dagger@centroid")
                 for i, job in enumerate(jobs)]
-        results = fly(ctx, jobs, f"evaluate {name} ({backend})", int(ctx.cfg.rollout.eval_batch_size))
+        kept_images[0] += sum(job.keep_images for job in jobs)
+        return jobs
+
+    def record(name, backend, jobs, results):
         for i, (job, res) in enumerate(zip(jobs, results)):
             rows["policy"].append(name)
             rows["regime"].append(job.regime)
@@ -226,14 +230,21 @@ def run(ctx):
             rows["first_in_view_s"].append(float(res["first_in_view_s"]))
             if job.keep_images:
                 logged.append((name, backend, job, res))
-        return results
 
-    for name, backend, regimes in plan:
-        fly_policy(name, backend, regimes)
+    def fly_policies(flights, desc):
+        """flights: [(name, backend, regimes, verification entries)]. Every policy's batches
+        go to the pool at once (each policy batched on its own, so the same episodes as
+        flying them one by one); rows in the order of `flights`."""
+        job_lists = [policy_jobs(*flight) for flight in flights]
+        for (name, backend, _, _), jobs, results in zip(flights, job_lists, fly_many(
+                ctx, job_lists, desc, int(ctx.cfg.rollout.eval_batch_size))):
+            record(name, backend, jobs, results)
+
+    flights = [(name, backend, regimes, ()) for name, backend, regimes in plan]
     if entries:
-        for name in ("dagger@centroid", VERIFY):  # the verification regimes, on the same starts
-            if name in policies:
-                fly_policy(name, learned, (), entries)
+        # The verification regimes, on the same starts.
+        flights += [(name, learned, (), entries) for name in ("dagger@centroid", VERIFY) if name in policies]
+    fly_policies(flights, f"evaluate {', '.join(dict.fromkeys(f[0] for f in flights))} ({learned})")
     # The best Table-1 policy on seen flights, again with the oracle heatmaps.
     success = {}
     table1 = [n for n in TABLE1 if n in policies]
@@ -243,7 +254,7 @@ def run(ctx):
     best = max(table1, key=lambda n: (success[n], TABLE1.index(n))) if table1 else None
     oracle = str(cfg.oracle_backend)
     if best is not None and oracle != learned:
-        fly_policy(best, oracle, ("seen", "unseen"))
+        fly_policies([(best, oracle, ("seen", "unseen"), ())], f"evaluate {best} ({oracle})")
 
     import pyarrow as pa
 

@@ -7,7 +7,8 @@ code (singer.learn.jobs and what it imports) in their traced code closures, and 
 
 from __future__ import annotations
 
-from singer.learn.jobs import PerceptionPaths, PolicyPaths, WorldPaths, fly_group, group_jobs, ungroup
+from singer.learn.jobs import (PerceptionPaths, PolicyPaths, WorldPaths, fly_group, group_jobs, longest_first,
+                               ungroup)
 from stages.common import perception_paths, world_paths
 
 
@@ -23,7 +24,23 @@ def fly(ctx, jobs: list, desc: str, batch_size: int | None = None) -> list[dict]
     """Fly policy jobs in fixed batches of `batch_size` (default `rollout.batch_size`;
     membership a pure function of the jobs' identities), one `ctx.map` item per batch;
     results in job order."""
-    if not jobs:
-        return []
-    groups, indices = group_jobs(jobs, int(batch_size if batch_size is not None else ctx.cfg.rollout.batch_size))
-    return ungroup(ctx.map(fly_group, groups, desc=f"{desc} ({len(jobs)} in {len(groups)} batches)"), indices)
+    return fly_many(ctx, [jobs], desc, batch_size)[0]
+
+
+def fly_many(ctx, job_lists: list[list], desc: str, batch_size: int | None = None) -> list[list[dict]]:
+    """`fly` for several job lists at once: each list is batched on its own (the same batches
+    as `fly(ctx, jobs)` gives it, so the same results), and all the batches go to one
+    `ctx.map`, longest first, so no worker idles at the end of one list while another
+    finishes it. Results per list, in job order."""
+    size = int(batch_size if batch_size is not None else ctx.cfg.rollout.batch_size)
+    grouped = [group_jobs(jobs, size) if jobs else ([], []) for jobs in job_lists]
+    batches = [(li, gi) for li, (groups, _) in enumerate(grouped) for gi in range(len(groups))]
+    order = longest_first([grouped[li][0][gi] for li, gi in batches])
+    n_jobs = sum(len(jobs) for jobs in job_lists)
+    flown = ctx.map(fly_group, [grouped[li][0][gi] for li, gi in (batches[k] for k in order)],
+                    desc=f"{desc} ({n_jobs} in {len(batches)} batches)") if batches else []
+    per_list: list[list] = [[None] * len(groups) for groups, _ in grouped]
+    for k, result in zip(order, flown):
+        li, gi = batches[k]
+        per_list[li][gi] = result
+    return [ungroup(per_list[li], indices) for li, (_, indices) in enumerate(grouped)]

@@ -17,7 +17,7 @@ def run(ctx):
     from singer.learn.iql import IQLConfig, train_iql
     from singer.policy.io import load_policy, save_policy
 
-    torch.set_num_threads(2)
+    torch.set_num_threads(int(ctx.cfg.torch_threads))
     cfg = ctx.cfg.iql
     mode = str(cfg.mode)
     model = load_policy(ctx.input("dagger@centroid.weights"), ctx.input("dagger@centroid.config"))

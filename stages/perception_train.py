@@ -82,7 +82,7 @@ def run(ctx):
     model, metrics = train_segmenter(rgb, query_ids, targets, query_embeds, epochs=int(cfg.epochs),
                                      batch_size=int(cfg.batch_size), lr=float(cfg.lr), seed=ctx.seed,
                                      val_fraction=float(cfg.val_fraction), distractor_mask=distractor_only,
-                                     num_threads=2, progress=_epoch_logger(ctx), precision=precision)
+                                     num_threads=int(ctx.cfg.torch_threads), progress=_epoch_logger(ctx), precision=precision)
     metrics = {**metrics, "precision": precision, "frames": n, "distractor_only_frames": int(distractor_only.sum()), "queries": queries,
                "distractor_labels": {q: [scene.label_names[d] for d in ds] for q, ds in zip(queries, distractors)}}
     save_segmenter(model, ctx.output("weights"), ctx.output("config"))

@@ -37,7 +37,15 @@ def test_every_group_combination_validates(profile):
 def test_the_pipeline_names_the_schema_and_the_engine_group_exists():
     assert load_spec(ROOT, check_imports=False).schema == "singer.schema:Config"
     config = compose_config(ROOT / "conf", [])
-    assert config["engine"] == {"strict_env": False, "jobs": 1, "skip": []}
+    # The default (small) runs two stages at once and leaves the verify variant out (15-minute budget).
+    assert config["engine"] == {"strict_env": False, "jobs": 2, "skip": ["search"]}
+
+
+@pytest.mark.parametrize("profile", PROFILES)
+def test_no_profile_oversubscribes_a_two_core_machine(profile):
+    """Stages at once x torch threads each <= 2 cores: an oversubscribed OpenMP pool spins."""
+    config = compose_config(ROOT / "conf", [f"profile={profile}"])
+    assert config["engine"]["jobs"] * config["torch_threads"] <= 2
 
 
 def test_foreach_variants_validate():

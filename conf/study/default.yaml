@@ -22,9 +22,4 @@ params:
     - [iql@head, dagger@centroid, hard]
     - [iql@full, dagger@centroid, hard_heldout]    # fresh starts of the same branches: the fair comparison
     - [iql@head, dagger@centroid, hard_heldout]
-    # Beyond the paper: declared arrival against the paper's best policy, on the same starts (success
-    # judged from outside, the measure both have; declared metrics per seed are in each member's report).
-    - [dagger@verify, dagger@centroid, seen]
-    - [dagger@verify, dagger@centroid, unseen]
-    - [dagger@verify, dagger@centroid, search]
-    - [dagger@verify, dagger@centroid, distractor]
+    # The verify variant (declared arrival) is left out of the default run: `singer study verify`.

@@ -1,8 +1,10 @@
-# Declared arrival against the paper's best policy over two seeds (`singer study verify`): seed 0 is
-# `make run`'s (cached when the store is shared), so this costs one more run, about 27 min on 2 cores.
+# Declared arrival against the paper's best policy over two seeds (`singer study verify`). The default
+# profile leaves the verify variant out (its 15-minute budget), so each member puts it back
+# (`engine.skip=[]`); seed 0 reuses `make run`'s stages when the store is shared and adds only the
+# verify variant and a new evaluation.
 members:
-  seed0: [seed=0]
-  seed1: [seed=1]
+  seed0: [seed=0, "engine.skip=[]"]
+  seed1: [seed=1, "engine.skip=[]"]
 inputs: [evaluate.episodes]
 aggregate: singer.report.study:aggregate
 publish: reports/study/${name}

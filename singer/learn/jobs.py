@@ -163,6 +163,15 @@ def group_jobs(jobs: list[PolicyJob], batch_size: int) -> tuple[list[list[Policy
     return [[jobs[i] for i in g] for g in groups], groups
 
 
+def longest_first(groups: list[list[PolicyJob]]) -> list[int]:
+    """Indices of the batches, the one with the most step budget (sum of its episodes' time
+    limits) first, ties in the given order: the order to hand batches to a pool so the last
+    ones to start are the short ones (less idle time at the end). Only the schedule: a
+    batch's results do not depend on when it runs."""
+    budget = [sum(step_limit(job) for job in group) for group in groups]
+    return sorted(range(len(groups)), key=lambda i: (-budget[i], i))
+
+
 def ungroup(results: list[list[Any]], groups: list[list[int]]) -> list[Any]:
     """Per-batch results back in the jobs' original order."""
     out: list[Any] = [None] * sum(len(g) for g in groups)
@@ -184,7 +193,19 @@ def fly_group(jobs: list[PolicyJob]) -> list[dict]:
         torch.set_num_threads(previous)
 
 
-def episode_for(job: PolicyJob, scene, field, camera, ref, start, plant):
+def step_limit(job: PolicyJob) -> int:
+    """The job's episode time limit in control steps: the reference's length with a margin,
+    or the whole limit from a search start (the turn comes before the reference)."""
+    from singer.sim import frames
+
+    whole = float(job.sim["max_time_s"]) * frames.CONTROL_HZ
+    if job.start is not None:
+        return int(whole)
+    n = len(job.ref_t)
+    return int(min(whole, max(n * 1.5, n + 40)))
+
+
+def episode_for(job: PolicyJob, scene, field, camera, start, plant):
     """The job's episode: its time limit (the reference's length with a margin, or the whole
     limit from a search start), noise stream and ending rules. A job with an arrival rule ends
     when its policy declares, so the outside settle ending is off for it."""
@@ -192,11 +213,8 @@ def episode_for(job: PolicyJob, scene, field, camera, ref, start, plant):
     from singer.sim.episode import Episode
 
     sim = job.sim
-    max_steps = int(min(sim["max_time_s"] * 20, max(len(ref) * 1.5, len(ref) + 40)))
-    if job.start is not None:  # a search start: the turn comes before the reference, so the whole time limit
-        max_steps = int(sim["max_time_s"] * 20)
     return Episode(scene, scene.targets[job.target_id], start, field=field, camera=camera,
-                   params=plant, max_steps=max_steps, rng=rng_for(*job.identity, "noise"),
+                   params=plant, max_steps=step_limit(job), rng=rng_for(*job.identity, "noise"),
                    sensor_noise_std=float(sim["sensor_noise_std"]), model_noise_std=float(sim["model_noise_std"]),
                    success_distance=float(sim["success_distance_m"]), collision_radius=float(sim["collision_radius_m"]),
                    settle_steps=None if job.arrival_rule is not None else frames.CONTROL_HZ)
@@ -223,7 +241,7 @@ def _fly_group(jobs: list[PolicyJob]) -> list[dict]:
         ref = Reference(t=np.asarray(job.ref_t), x=np.asarray(job.ref_x), u=np.asarray(job.ref_u))
         start, mass_factor, thrust_factor = start_state(job)
         plant = QuadParams(mass_factor=mass_factor, thrust_factor=thrust_factor)
-        episodes.append(episode_for(job, scene, field, renderer.camera, ref, start, plant))
+        episodes.append(episode_for(job, scene, field, renderer.camera, start, plant))
         references.append(ref if job.label else None)
         plants.append(plant)
         factors.append((mass_factor, thrust_factor))

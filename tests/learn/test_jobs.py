@@ -90,10 +90,10 @@ def test_a_declaring_policy_ends_its_own_flight_not_the_settle_rule():
            "collision_radius_m": 0.15}
     job = rollout_jobs({**base(), "sim": sim}, {0: (0, "green clock", ref)}, 1, "t", 0, 0, label=False)[0]
     start = hover
-    plain = episode_for(job, scene, field, Camera.scaled(32, 24), ref, start, QuadParams())
-    declaring = episode_for(replace(job, arrival_rule=(0.5, 5)), scene, field, Camera.scaled(32, 24), ref, start,
+    plain = episode_for(job, scene, field, Camera.scaled(32, 24), start, QuadParams())
+    declaring = episode_for(replace(job, arrival_rule=(0.5, 5)), scene, field, Camera.scaled(32, 24), start,
                             QuadParams())
     assert plain.settle_steps == frames.CONTROL_HZ and declaring.settle_steps is None
-    searching = episode_for(replace(job, start=tuple(start)), scene, field, Camera.scaled(32, 24), ref, start,
+    searching = episode_for(replace(job, start=tuple(start)), scene, field, Camera.scaled(32, 24), start,
                             QuadParams())
     assert searching.max_steps == int(job.sim["max_time_s"] * 20) >= plain.max_steps
