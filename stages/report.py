@@ -149,7 +149,8 @@ def _verification_section(ctx, flights, search, occ, extent, targets, sources) -
              "`dagger@verify` (centroid + an arrival output + search demonstrations) declares its own arrival; "
              "`dagger@centroid` flies the same starts and is judged from outside. Declared success: declared inside "
              "the success distance with the target in view; false arrival: declared anywhere else; missed arrival: "
-             "was there, never declared; SPL with the expert's RRT* path from the start as the shortest path. "
+             "was there, never declared; SPL with the expert's RRT* path from the start as the shortest path, counting "
+             "declared successes (SPL) or successes judged from outside (SPL (outside), the one both policies have). "
              "Rates with Wilson 95 % intervals, means with normal 95 % intervals.\n\n"
              + verification_markdown(flights,
                                      perception=str(ctx.cfg.perception.eval_backend)) + f"\n\n![search tracks]({ctx.output('search_tracks').name})\n\n"

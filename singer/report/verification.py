@@ -9,6 +9,9 @@ Definitions (per episode; `declared` means the policy itself ended the flight):
 - SPL (Anderson et al. 2018, "On evaluation of embodied navigation agents"):
   mean over episodes of S_i * l_i / max(p_i, l_i), with S_i the declared success, l_i the
   shortest path (the expert's path length from that start) and p_i the flown path length;
+- SPL judged from outside: the same with S_i the paper's success (final position within the
+  success distance, target in view), where rows carry `success`: the one SPL a policy
+  without an arrival output has, so the two policies compare on it;
 - correct abstention (queries naming nothing in the scene): never declared, no collision;
 - search time: seconds until the target was first in view (episodes that ever saw it).
 
@@ -56,6 +59,13 @@ def _mean_ci(values: list[float]) -> dict:
             "n": int(len(v))}
 
 
+def _spl(rows: list[Mapping], success: list[bool]) -> dict:
+    # No SPL where a row has no shortest path (nothing to find: the absent regime).
+    if not rows or not all(float(r["shortest_path_m"]) > 0 for r in rows):
+        return _mean_ci([])
+    return _mean_ci([spl_term(s, float(r["shortest_path_m"]), float(r["path_length_m"])) for s, r in zip(success, rows)])
+
+
 def verification_metrics(rows: Iterable[Mapping]) -> dict:
     """The metrics above for one group of episodes (one policy on one regime)."""
     rows = list(rows)
@@ -73,9 +83,8 @@ def verification_metrics(rows: Iterable[Mapping]) -> dict:
         "missed_arrival": Rate(sum((not d) and bool(r["ever_at_target"]) for d, r in zip(declared, rows)), n).to_dict(),
         "collision": Rate(sum(bool(r["collision"]) for r in rows), n).to_dict(),
         "correct_abstention": Rate(sum((not d) and not bool(r["collision"]) for d, r in zip(declared, rows)), n).to_dict(),
-        "spl": _mean_ci([spl_term(s, float(r["shortest_path_m"]), float(r["path_length_m"]))
-                         for s, r in zip(success, rows)] if all(
-                             float(r["shortest_path_m"]) > 0 for r in rows) else []),
+        "spl": _spl(rows, success),
+        "spl_outside": _spl(rows, [bool(r["success"]) for r in rows]) if all("success" in r for r in rows) else _spl([], []),
         "search_time_s": _mean_ci([float(r["first_in_view_s"]) for r in rows
                                    if r["first_in_view_s"] is not None and np.isfinite(float(r["first_in_view_s"]))]),
     }
@@ -118,7 +127,7 @@ def verification_markdown(rows: Iterable[Mapping], perception: str | None = None
     if not rows:
         return "No verification flights in this run."
     lines = ["| Policy | Regime | Runs | Success (outside) | Declared success | False arrival | Missed arrival | "
-             "SPL | Correct abstention | First sight (s) |", "|---|---|---|---|---|---|---|---|---|---|"]
+             "SPL | SPL (outside) | Correct abstention | First sight (s) |", "|---|---|---|---|---|---|---|---|---|---|---|"]
     groups = {(g["policy"], g["regime"]): g for g in metrics_by_group(rows)}
     for regime in SHOWN_REGIMES:
         for policy in COMPARED:
@@ -134,6 +143,7 @@ def verification_markdown(rows: Iterable[Mapping], perception: str | None = None
                 _pct(g["false_arrival"]) if declares else "n/a",
                 _pct(g["missed_arrival"]) if declares else "n/a",
                 _mean(g["spl"]) if declares else "n/a",
+                _mean(g["spl_outside"]),
                 _pct(g["correct_abstention"]) if declares and regime == "absent" else "n/a",
                 _mean(g["search_time_s"], 1)]) + " |")
     tests = ["", "Paired on the same starts (exact McNemar on success judged from outside, the only "

@@ -59,3 +59,14 @@ def test_groups_and_missing_columns():
     with pytest.raises(ValueError, match="lacks"):
         verification_metrics([{"policy": "x"}])
     assert math.isnan(float("nan"))
+
+
+def test_spl_judged_from_outside_counts_the_papers_success():
+    """A policy without an arrival output never declares, so its SPL counts the outside success."""
+    rows = [dict(_row(False, False, True, path=10.0, shortest=5.0), success=True),    # 0.5
+            dict(_row(False, False, False, path=3.0, shortest=6.0), success=True),    # flown shorter: 1
+            dict(_row(False, False, False, collision=True), success=False)]
+    m = verification_metrics(rows)
+    assert m["spl"]["mean"] == 0.0  # nothing declared
+    assert m["spl_outside"]["mean"] == pytest.approx((0.5 + 1.0) / 3)
+    assert verification_metrics([_row(True, True, True)])["spl_outside"]["n"] == 0  # rows without `success`
