@@ -192,9 +192,10 @@ def run(ctx):
                             "collision", "final_distance_m", "steps", "traj_pos_m", "declared", "declared_at_target",
                             "ever_at_target", "path_length_m", "shortest_path_m", "first_in_view_s")}
     logged = []
-    kept_images = [0]  # dagger@centroid flights so far that keep their frames for the MCAP log
+    kept_images = 0  # dagger@centroid flights so far that keep their frames for the MCAP log
 
     def policy_jobs(name, backend, regimes, verification=()):
+        nonlocal kept_images
         from singer.report.verification import path_length
 
         base = job_base(ctx, backend, ctx.input(f"{name}.weights"), ctx.input(f"{name}.config"))
@@ -203,9 +204,9 @@ def run(ctx):
                             int(cfg.hard_heldout_per_branch), cfg.get("seen_branches"), **fields)
         jobs = [replace(job, extra={"shortest_path_m": path_length(np.asarray(job.ref_x)[:, :3])}) for job in jobs]
         jobs += verification_jobs(base, refs["train"], list(verification), ctx.seed, **fields)
-        jobs = [replace(job, keep_images=kept_images[0] + i < int(cfg.mcap_episodes) and name == "dagger@centroid")
+        jobs = [replace(job, keep_images=kept_images + i < int(cfg.mcap_episodes) and name == "dagger@centroid")
                 for i, job in enumerate(jobs)]
-        kept_images[0] += sum(job.keep_images for job in jobs)
+        kept_images += sum(job.keep_images for job in jobs)
         return jobs
 
     def record(name, backend, jobs, results):

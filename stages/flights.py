@@ -33,14 +33,14 @@ def fly_many(ctx, job_lists: list[list], desc: str, batch_size: int | None = Non
     `ctx.map`, longest first, so no worker idles at the end of one list while another
     finishes it. Results per list, in job order."""
     size = int(batch_size if batch_size is not None else ctx.cfg.rollout.batch_size)
-    grouped = [group_jobs(jobs, size) if jobs else ([], []) for jobs in job_lists]
-    batches = [(li, gi) for li, (groups, _) in enumerate(grouped) for gi in range(len(groups))]
-    order = longest_first([grouped[li][0][gi] for li, gi in batches])
+    grouped = [group_jobs(jobs, size) for jobs in job_lists]
+    batches = [(li, gi, batch) for li, (groups, _) in enumerate(grouped) for gi, batch in enumerate(groups)]
+    order = longest_first([batch for _, _, batch in batches])
     n_jobs = sum(len(jobs) for jobs in job_lists)
-    flown = ctx.map(fly_group, [grouped[li][0][gi] for li, gi in (batches[k] for k in order)],
+    flown = ctx.map(fly_group, [batches[k][2] for k in order],
                     desc=f"{desc} ({n_jobs} in {len(batches)} batches)") if batches else []
     per_list: list[list] = [[None] * len(groups) for groups, _ in grouped]
     for k, result in zip(order, flown):
-        li, gi = batches[k]
+        li, gi, _ = batches[k]
         per_list[li][gi] = result
     return [ungroup(per_list[li], indices) for li, (_, indices) in enumerate(grouped)]

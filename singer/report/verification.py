@@ -84,7 +84,8 @@ def verification_metrics(rows: Iterable[Mapping]) -> dict:
         "collision": Rate(sum(bool(r["collision"]) for r in rows), n).to_dict(),
         "correct_abstention": Rate(sum((not d) and not bool(r["collision"]) for d, r in zip(declared, rows)), n).to_dict(),
         "spl": _spl(rows, success),
-        "spl_outside": _spl(rows, [bool(r["success"]) for r in rows]) if all("success" in r for r in rows) else _spl([], []),
+        "spl_outside": (_spl(rows, [bool(r["success"]) for r in rows]) if all("success" in r for r in rows)
+                        else _mean_ci([])),
         "search_time_s": _mean_ci([float(r["first_in_view_s"]) for r in rows
                                    if r["first_in_view_s"] is not None and np.isfinite(float(r["first_in_view_s"]))]),
     }
