@@ -10,6 +10,14 @@ and `two_workers`: two single-threaded worker processes flying at once, the way 
 pool runs them on 2 cores.
 
 Goal (issue 12): >= 870 steps/s at the best B, 10x the 87 steps/s of the one-episode loop.
+
+`ceiling`: what the measured parts allow on this machine's cores. The rollout's own frames
+are recorded at the best B and split into the renderer's phases (cull, project, bin,
+composite; 1 thread, `bench_render.bench_phases`); the per-step time of everything else
+comes from the best-B row (torch, features and dynamics run on one thread, so wall = core
+time). `steps_per_s_without_compositing` is the core count over the per-step core time
+with compositing taken as free, `steps_per_s_without_rendering` with the whole renderer
+free: upper bounds of what faster compositing alone, or any renderer, could reach.
 """
 
 from __future__ import annotations
@@ -60,12 +68,53 @@ def _world(width: int, height: int, threads: int, max_steps: int, seed: int = 0)
             queries.append(target.query)
         return episodes, queries
 
-    def fly(size: int, timings: dict | None = None) -> int:
+    def fly(size: int, timings: dict | None = None, record: list | None = None) -> int:
+        """Fly `size` drones; `record` (a list) receives the (B, 10) states of every render call."""
         episodes, queries = fleet(size)
-        logs = fly_policy_batch(episodes, model, backend, queries, renderer=renderer, timings=timings)
+        view = renderer if record is None else _RecordingRenderer(renderer, record)
+        logs = fly_policy_batch(episodes, model, backend, queries, renderer=view, timings=timings)
         return sum(len(log.times) for log in logs)
 
+    fly.scene = scene
     return fly
+
+
+class _RecordingRenderer:
+    """A renderer that keeps the states it was asked to render (the rollout's own frames)."""
+
+    def __init__(self, renderer, record: list):
+        self._renderer = renderer
+        self._record = record
+
+    def render_states(self, states, *args, **kwargs):
+        self._record.append(np.array(states, dtype=np.float64))
+        return self._renderer.render_states(states, *args, **kwargs)
+
+    def __getattr__(self, name):
+        return getattr(self._renderer, name)
+
+
+def _ceiling(fly, size: int, row: dict, max_frames: int = 400) -> dict:
+    """Upper bounds on steps/s from the measured parts (see the module docstring)."""
+    import os
+
+    from bench.bench_render import bench_phases
+
+    record: list = []
+    fly(size, record=record)
+    states = np.concatenate(record)
+    states = states[:: max(1, len(states) // max_frames)][:max_frames]
+    phases = bench_phases(fly.scene, states)
+    ms = phases["ms_per_frame"]
+    other_ms = row["ms_per_step"] - row["render_ms_per_step"]
+    without_compositing = other_ms + ms["cull"] + ms["project"] + ms["bin"]
+    cores = os.cpu_count() or 1
+    return {"batch": size, "frames": len(states), "render_phases_ms_per_frame": ms,
+            "render_counts": {k: v for k, v in phases.items() if k.startswith("mean_")},
+            "other_core_ms_per_step": round(other_ms, 3), "cores": cores,
+            "core_ms_per_step_without_compositing": round(without_compositing, 3),
+            "steps_per_s_without_compositing": round(cores * 1e3 / without_compositing, 1),
+            "steps_per_s_without_rendering": round(cores * 1e3 / other_ms, 1)}
 
 
 def _worker(size, width, height, max_steps, steps_per_run, seed, barrier, results):
@@ -119,6 +168,7 @@ def main(width: int = 64, height: int = 36, batch_sizes=(1, 8, 32, 64), steps_pe
         }
     workers = {str(size): _two_workers(size, width, height, max_steps, steps_per_run // 2) for size in worker_batches}
     best = max(rows, key=lambda b: rows[b]["steps_per_s"])
+    ceiling = _ceiling(fly, int(best), rows[best])
     best_workers = max(workers, key=lambda b: workers[b]["steps_per_s"]) if workers else None
     top = max([rows[best]["steps_per_s"]] + [w["steps_per_s"] for w in workers.values()])
     return {"resolution": [width, height], "render_threads": threads, "torch_threads": 1, "batches": rows,
@@ -126,7 +176,7 @@ def main(width: int = 64, height: int = 36, batch_sizes=(1, 8, 32, 64), steps_pe
             "best_two_workers_batch": int(best_workers) if best_workers else None,
             "best_two_workers_steps_per_s": workers[best_workers]["steps_per_s"] if best_workers else None,
             "b1_steps_per_s": rows.get("1", {}).get("steps_per_s"), "before_steps_per_s": BEFORE_STEPS_PER_S,
-            "goal_steps_per_s": GOAL_STEPS_PER_S, "meets_goal": top >= GOAL_STEPS_PER_S}
+            "goal_steps_per_s": GOAL_STEPS_PER_S, "meets_goal": top >= GOAL_STEPS_PER_S, "ceiling": ceiling}
 
 
 if __name__ == "__main__":
