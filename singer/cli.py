@@ -51,12 +51,14 @@ def cmd_run(args) -> int:
     targets, overrides = _split(args.items)
     force = [f for group in (args.force or []) for f in group.split(",") if f]
     members = expand_sweep(overrides) if args.multirun else [overrides]
+    # Every member's config is composed and checked before the first one runs, so a bad value
+    # late in a sweep exits 2 up front instead of after the earlier members have trained.
+    projects = [Project(_project(args), member) for member in members]
     everything: list[dict] = []
     code = 0
-    for index, member in enumerate(members):
+    for index, (member, project) in enumerate(zip(members, projects)):
         if args.multirun and not args.json:
             print(f"== sweep {index + 1}/{len(members)}: {' '.join(member) or '(no overrides)'}", flush=True)
-        project = Project(_project(args), member)
         if args.dry_run:
             spec = project.spec
             names = spec.resolve_targets(targets) if targets else list(spec.stages)
@@ -366,13 +368,28 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
+def _parse(parser: argparse.ArgumentParser, argv: list[str], verb_at: int | None) -> argparse.Namespace:
+    """Parse with the verb's own parser in intermixed mode, so flags and overrides may come in
+    any order (`singer run --dry-run a=1 --force s b=2`), as in Hydra or DVC. argparse cannot
+    intermix through subparsers, so the options before the verb are parsed on their own."""
+    verbs = next(a for a in parser._actions if isinstance(a, argparse._SubParsersAction))
+    if verb_at is None or argv[verb_at] not in verbs.choices:
+        return parser.parse_args(argv)  # no or unknown verb: the top-level error or help
+    # The leading options (--project) checked by the top parser, with a verb that takes no
+    # arguments of its own standing in for the real one.
+    namespace = parser.parse_args(argv[:verb_at] + ["render"])
+    del namespace.verb
+    namespace.verb = argv[verb_at]
+    return verbs.choices[argv[verb_at]].parse_intermixed_args(argv[verb_at + 1:], namespace=namespace)
+
+
 def main(argv: list[str] | None = None) -> int:
     argv = list(sys.argv[1:] if argv is None else argv)
     verb_at = next((i for i, a in enumerate(argv) if not a.startswith("-") and (i == 0 or argv[i - 1] != "--project")), None)
     if verb_at is not None and argv[verb_at] == "render":
         return cmd_render(argv[verb_at + 1:])
     parser = build_parser()
-    args = parser.parse_args(argv)
+    args = _parse(parser, argv, verb_at)
     try:
         return args.func(args)
     except PipelineError as error:
