@@ -169,3 +169,41 @@ def test_importing_the_cli_imports_no_heavy_library():
     )
     proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
     assert proc.stdout.strip() == "[]"
+
+
+def test_flags_and_overrides_mix_in_any_order(toy, singer):
+    """`run --dry-run square.power=4 square` parses like `run square square.power=4 --dry-run`."""
+    singer(toy, "run", "square", check=0)
+    proc = singer(toy, "run", "--dry-run", "square.power=4", "square", check=0)
+    assert "square  would-run" in proc.stdout and "square.power changed: 2 -> 4" in proc.stdout
+    rows = json.loads(singer(toy, "run", "--force", "square", "square", "--json", check=0).stdout)
+    assert [(r["stage"], r["status"]) for r in rows] == [("make_numbers", "cached"), ("square", "ran")]
+    rows = json.loads(singer(toy, "status", "--json", "square.power=4", check=0).stdout)
+    assert {r["stage"]: r["state"] for r in rows}["square"] == "stale"
+
+
+def test_a_mistyped_key_is_named_with_the_closest_real_one(toy, singer):
+    err = singer(toy, "run", "--dry-run", "square.powr=3", check=2).stderr
+    assert "unknown key square.powr (did you mean square.power?)" in err
+    assert "+square.powr" not in err  # not Hydra's advice to append it, which the schema would refuse
+
+
+def test_a_non_finite_override_exits_2_naming_it(toy, singer):
+    for value in ("nan", "inf", "-inf"):
+        err = singer(toy, "run", "--dry-run", f"square.power={value}", check=2).stderr
+        assert f"square.power = {value}: expected a finite number" in err and "Traceback" not in err
+
+
+def test_a_sweep_checks_every_member_before_running_any(toy, singer):
+    proc = singer(toy, "run", "-m", "square", "square.power=3,nan", check=2)
+    assert "square.power" in proc.stderr
+    assert "ran" not in proc.stdout  # the good member did not run first
+    assert json.loads(singer(toy, "status", "--json", check=0).stdout)[0]["state"] == "never-run"
+
+
+def test_a_run_target_without_its_function_fails_before_any_stage(toy, singer):
+    spec = toy / "pipeline.yaml"
+    spec.write_text(spec.read_text().replace("run: stages.toy:square", "run: stages.toy:no_such_stage"))
+    proc = singer(toy, "run", check=2)
+    assert "module has no function 'no_such_stage'" in proc.stderr
+    assert proc.stdout.strip() == ""  # make_numbers, upstream of it, did not run either

@@ -13,8 +13,11 @@ views too, lists come back as tuples. Reading anything else raises `UndeclaredPa
 
 from __future__ import annotations
 
+import difflib
 import json
+import math
 import os
+import re
 import sys
 from collections.abc import Mapping
 from pathlib import Path
@@ -72,9 +75,26 @@ def compose_config(conf_dir: Path, overrides: list[str], cache_dir: Path | None 
         except (OSError, ValueError):
             pass
     config = _hydra_compose(conf_dir, list(overrides))
+    non_finite = _non_finite(config)
+    if non_finite:
+        # Every config value goes into a stage's key as canonical JSON, which has no NaN or
+        # infinity: refuse them here with their names, not later as a JSON traceback.
+        shown = ", ".join(f"{path} = {value}" for path, value in non_finite)
+        raise PipelineError(f"config: {shown}: expected a finite number")
     if cache_file is not None and not _reads_environment(conf_dir):
         atomic_write_text(cache_file, canonical_json(config))
     return config
+
+
+def _non_finite(data: Any, path: str = "") -> list[tuple[str, float]]:
+    """(dotted path, value) of every NaN or infinite number in the composed config."""
+    if isinstance(data, float):
+        return [] if math.isfinite(data) else [(path, data)]
+    if isinstance(data, dict):
+        return [found for key, value in data.items() for found in _non_finite(value, f"{path}.{key}" if path else str(key))]
+    if isinstance(data, list):
+        return [found for i, value in enumerate(data) for found in _non_finite(value, f"{path}[{i}]")]
+    return []
 
 
 def _hydra_compose(conf_dir: Path, overrides: list[str]) -> dict:
@@ -91,7 +111,9 @@ def _hydra_compose(conf_dir: Path, overrides: list[str]) -> dict:
             cfg = compose(config_name="config", overrides=overrides)
             data = OmegaConf.to_container(cfg, resolve=True)
     except (HydraException, OmegaConfBaseException) as error:
-        raise PipelineError(f"config: {error}") from None
+        missing = re.match(r"Could not override '([^']+)'", str(error))
+        hint = _unknown_key_hint(conf_dir, overrides, missing.group(1)) if missing else None
+        raise PipelineError(f"config: {hint or error}") from None
     except ValueError as error:  # Hydra raises plain ValueError for some override mistakes
         raise PipelineError(f"config: {error}") from None
     finally:
@@ -99,6 +121,32 @@ def _hydra_compose(conf_dir: Path, overrides: list[str]) -> dict:
     if not isinstance(data, dict):
         raise PipelineError("config: the composed config is not a mapping")
     return data
+
+
+def _unknown_key_hint(conf_dir: Path, overrides: list[str], key: str) -> str | None:
+    """'unknown key bc.epoch (did you mean bc.epochs?) ...' for an override of a key the config
+    lacks, instead of Hydra's advice to append it with '+' (which the schema then rejects);
+    None when the key turns out to exist (the failure was something else)."""
+    def override_key(text: str) -> str:
+        return text.split("=", 1)[0].lstrip("+~")
+
+    try:
+        config = _hydra_compose(conf_dir, [o for o in overrides if override_key(o) != key])
+    except PipelineError:
+        return None
+    node: Any = config
+    parts = key.split(".")
+    for depth, part in enumerate(parts):
+        if not isinstance(node, dict):
+            return None
+        if part not in node:
+            where = ".".join(parts[:depth])
+            close = difflib.get_close_matches(part, [str(k) for k in node], n=1)
+            guess = f" (did you mean {'.'.join(parts[:depth] + close)}?)" if close else ""
+            has = ", ".join(sorted(str(k) for k in node))
+            return f"unknown key {key}{guess}; {where or 'the config'} has: {has}"
+        node = node[part]
+    return None
 
 
 def _register_resolvers(omegaconf) -> None:
