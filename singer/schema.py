@@ -302,3 +302,43 @@ class Config:
     executor: Executor = field()
     scene: Scene = field()
     perception: Perception = field()
+
+    @staticmethod
+    def cross_checks(data: dict) -> list[str]:
+        """Rules across keys (see `singer.pipeline.schema.validate_config`), so that these
+        mistakes exit 2 before the first stage instead of when the stage that reads them runs."""
+        problems = []
+        perception = data["perception"]
+        if "clipseg" in (perception["backend"], perception["eval_backend"]) and not perception["clipseg"]["path"]:
+            problems.append("perception.clipseg.path = null: the clipseg backend needs a local CLIPSeg model "
+                            "directory (perception.clipseg.path=DIR)")
+        low, high = data["expert"]["altitude_band_m"]
+        if low > high:
+            problems.append(f"expert.altitude_band_m = [{low}, {high}]: expected low <= high")
+        queries = data["evaluate"].get("queries")
+        known = _scene_queries(data["scene"]) if queries else None
+        for query in (queries or []) if known is not None else []:
+            if str(query) not in known:
+                problems.append(f"evaluate.queries: unknown query {str(query)!r}; this scene's targets are "
+                                + ", ".join(repr(q) for q in known))
+        return problems
+
+
+def _scene_queries(scene: dict) -> list[str] | None:
+    """The target queries of the configured scene, or None when they cannot be read up front
+    (the scene stage then reports the scene's own problem)."""
+    if scene["kind"] == "room":
+        from singer.sim.room import TARGET_RADII
+
+        return list(TARGET_RADII)
+    path = scene.get("yaml")
+    if not path or path == "???":
+        return None
+    try:
+        import yaml
+
+        with open(path) as handle:
+            meta = yaml.safe_load(handle)
+        return [str(t["query"]) for t in meta["targets"]]
+    except Exception:  # unreadable or malformed: the scene stage names the problem
+        return None

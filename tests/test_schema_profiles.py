@@ -106,3 +106,32 @@ def test_a_schema_error_says_what_was_expected(project_copy, singer, tmp_path, m
     proc = singer(project_copy, "status", "profile=tiny", "+bc.nosuch=1")
     assert proc.returncode == 2
     assert "config: bc.nosuch = 1: unknown key" in proc.stderr and "epochs" in proc.stderr
+
+
+@pytest.mark.parametrize("overrides, message", [
+    (["perception=clipseg"], "perception.clipseg.path = null: the clipseg backend needs"),
+    (["perception.eval_backend=clipseg"], "perception.clipseg.path = null"),
+    (["expert.altitude_band_m=[1.4,1.0]"], "expert.altitude_band_m = [1.4, 1.0]: expected low <= high"),
+    (["evaluate.queries=[purple cow]"], "unknown query 'purple cow'; this scene's targets are 'green clock'"),
+])
+def test_rules_across_keys_are_checked_before_any_stage(overrides, message):
+    """What only a stage would have found (minutes in), the config check names up front."""
+    from singer.pipeline.errors import PipelineError
+
+    config = compose_config(ROOT / "conf", ["profile=tiny", *overrides])
+    with pytest.raises(PipelineError, match=re.escape(message)):
+        validate_config(config, Config)
+
+
+def test_queries_of_a_ply_scene_come_from_its_metadata(tmp_path):
+    from singer.pipeline.errors import PipelineError
+
+    meta = tmp_path / "scene.yaml"
+    meta.write_text("targets:\n  - {query: red mug}\n")
+    base = ["profile=tiny", "scene=ply", f"scene.path={tmp_path / 'scene.ply'}"]
+    validate_config(compose_config(ROOT / "conf", base + ["evaluate.queries=[red mug]"]), Config)
+    with pytest.raises(PipelineError, match="unknown query 'boxes'; this scene's targets are 'red mug'"):
+        validate_config(compose_config(ROOT / "conf", base + ["evaluate.queries=[boxes]"]), Config)
+    # No readable metadata: the scene stage reports that, so the check stays silent.
+    validate_config(compose_config(ROOT / "conf", ["profile=tiny", "scene=ply", "scene.path=/nowhere/s.ply",
+                                                   "evaluate.queries=[boxes]"]), Config)

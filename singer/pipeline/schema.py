@@ -12,7 +12,9 @@ other unions, `Literal[...]`, `list[X]`, `tuple[X, ...]`, `tuple[X, Y]`, `dict[s
 `typing.Any` and nested dataclasses. Bounds come from field metadata, `field(metadata={"ge": 1})`
 with `ge`, `gt`, `le`, `lt`; they apply to every number under the field (list items too). A
 field without a default is required; one with a default may be absent (the default is not
-filled in: the data is only checked). Keys not in the schema are errors.
+filled in: the data is only checked). Keys not in the schema are errors. A schema class may
+define `cross_checks(data) -> list[str]` (a staticmethod) for rules across keys; it runs once
+the types are right, and its problems are reported like the others.
 """
 
 from __future__ import annotations
@@ -35,6 +37,11 @@ def validate_config(data: Any, schema_cls: type, *, prefix: str = "config: ") ->
         raise PipelineError(f"schema {schema_cls!r} is not a dataclass")
     problems: list[str] = []
     _check_dataclass(data, schema_cls, "", problems)
+    cross_checks = getattr(schema_cls, "cross_checks", None)
+    if not problems and callable(cross_checks):
+        # Rules across keys (a backend that needs a path, a low bound above a high one), run
+        # once every key has its type, so the schema's own code may index freely.
+        problems.extend(cross_checks(data))
     if problems:
         shown = problems[:MAX_PROBLEMS]
         if len(problems) > MAX_PROBLEMS:
