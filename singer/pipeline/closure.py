@@ -30,7 +30,7 @@ from pathlib import Path
 from singer.store.fsutil import atomic_write_text
 from singer.store.hashing import RACY_WINDOW_NS
 
-IMPORT_CACHE_VERSION = 1
+IMPORT_CACHE_VERSION = 2
 _STDLIB = frozenset(sys.stdlib_module_names) | {"__future__", "__main__"}
 
 
@@ -41,7 +41,8 @@ class Closure:
 
 
 class ImportCache:
-    """Persistent map from a source file's stat signature to the module names it imports."""
+    """Persistent map from a source file's stat signature to the module names it imports and
+    the names its top level binds (`bindings`)."""
 
     def __init__(self, path: Path | None):
         self.path = path
@@ -56,17 +57,25 @@ class ImportCache:
                 self._entries = {}
 
     def imports(self, path: Path, module: str, is_package: bool) -> list[str]:
+        return self._facts(path, module, is_package)[0]
+
+    def bindings(self, path: Path, module: str, is_package: bool) -> list[str]:
+        """Names the module's top level binds (see `top_level_bindings`)."""
+        return self._facts(path, module, is_package)[1]
+
+    def _facts(self, path: Path, module: str, is_package: bool) -> list:
         absolute = os.path.abspath(path)
         st = os.stat(absolute)
         signature = [st.st_ino, st.st_mtime_ns, st.st_ctime_ns, st.st_size, module]
         entry = self._entries.get(absolute)
         if entry is not None and entry[:5] == signature:
-            return entry[5]
-        names = imported_names(Path(absolute).read_bytes(), module, is_package, absolute)
+            return entry[5:7]
+        tree = _parse(Path(absolute).read_bytes(), absolute)
+        facts = [_imported_names(tree, module, is_package), top_level_bindings(tree)]
         if time.time_ns() - st.st_mtime_ns > RACY_WINDOW_NS:  # as StatCache: an edit in the same tick
-            self._entries[absolute] = signature + [names]
+            self._entries[absolute] = signature + facts
             self._dirty = True
-        return names
+        return facts
 
     def save(self) -> None:
         if self._dirty and self.path is not None:
@@ -81,15 +90,43 @@ def _prefixes(dotted: str) -> list[str]:
     return [".".join(parts[: i + 1]) for i in range(len(parts))]
 
 
-def imported_names(source: bytes, module: str, is_package: bool, filename: str = "<source>") -> list[str]:
-    """Absolute module names a file may import (packages on the way included; a `from x
-    import y` contributes `x.y`, which resolution later keeps only if it is a module)."""
+def _parse(source: bytes, filename: str) -> ast.Module:
     from singer.pipeline.errors import PipelineError
 
     try:
-        tree = ast.parse(source, filename=filename)
+        return ast.parse(source, filename=filename)
     except SyntaxError as error:
         raise PipelineError(f"code closure: cannot parse {filename}: {error.msg} (line {error.lineno})") from None
+
+
+def top_level_bindings(tree: ast.Module) -> list[str]:
+    """Names a module's top level binds (def, class, assignment, import); "*" when a star
+    import or a module `__getattr__` may bind others, so a check of a name must not fail."""
+    names: set[str] = set()
+    for node in tree.body:
+        if isinstance(node, (ast.FunctionDef, ast.AsyncFunctionDef, ast.ClassDef)):
+            names.add(node.name)
+        elif isinstance(node, (ast.Import, ast.ImportFrom)):
+            for alias in node.names:
+                names.add("*" if alias.name == "*" else alias.asname or alias.name.partition(".")[0])
+        elif isinstance(node, (ast.Assign, ast.AnnAssign, ast.AugAssign)):
+            targets = node.targets if isinstance(node, ast.Assign) else [node.target]
+            for target in targets:
+                names.update(n.id for n in ast.walk(target) if isinstance(n, ast.Name))
+        elif isinstance(node, (ast.If, ast.Try, ast.With, ast.For, ast.While)):
+            names.add("*")  # conditional definitions: too dynamic to judge statically
+    if "__getattr__" in names:
+        names.add("*")
+    return sorted(names)
+
+
+def imported_names(source: bytes, module: str, is_package: bool, filename: str = "<source>") -> list[str]:
+    """Absolute module names a file may import (packages on the way included; a `from x
+    import y` contributes `x.y`, which resolution later keeps only if it is a module)."""
+    return _imported_names(_parse(source, filename), module, is_package)
+
+
+def _imported_names(tree: ast.Module, module: str, is_package: bool) -> list[str]:
     package = module if is_package else module.rpartition(".")[0]
     names: set[str] = set()
     for node in ast.walk(tree):

@@ -196,6 +196,12 @@ class Project:
             if self.resolver.file_of(module) is None:
                 raise PipelineError(f"pipeline.yaml: stage '{stage.name}': run module '{module}' is not a Python file "
                                     f"of the project ({self.root})")
+            file, is_package = self.resolver.file_of(module)
+            function = stage.run.split(":", 1)[1]
+            bound = self.import_cache.bindings(file, module, is_package)
+            if function not in bound and "*" not in bound:
+                raise PipelineError(f"pipeline.yaml: stage '{stage.name}': run target '{stage.run}': module has no "
+                                    f"function '{function}' ({self.resolver.relpath(file)} defines no such name)")
             extra_py = [self.root / rel for rel in self._extra_code(stage) if rel.endswith(".py")]
             found = trace(self.resolver, self.import_cache, [module], extra_py)
             self._closure_memo[memo_key] = found
@@ -614,6 +620,10 @@ class Runner:
         if spec.skipped:
             self.echo("left out (engine.skip): " + ", ".join(
                 n if why == "engine.skip" else f"{n} ({why})" for n, why in spec.skipped.items()))
+        for name in order:
+            # Every stage's code up front (memoized, parses cached by stat): a run target that
+            # names a missing function fails here, not after its upstream stages have run.
+            self.project.closure(spec.stages[name])
         self.store.root.mkdir(parents=True, exist_ok=True)
         self.store.clean_stale_staging()
         results: dict[str, StageResult] = {}

@@ -38,6 +38,19 @@ def test_imported_names_sees_nested_relative_and_literal_imports():
     assert "top.mid.x" in imported_names(b"from . import x\n", "top.mid", is_package=True)
 
 
+def test_top_level_bindings_name_what_a_run_target_can_call():
+    import ast
+
+    from singer.pipeline.closure import top_level_bindings
+
+    source = "import os.path\nfrom x import y as z\ndef run(ctx): pass\nclass K: pass\nA = B = 1\nc: int = 2\n"
+    assert top_level_bindings(ast.parse(source)) == ["A", "B", "K", "c", "os", "run", "z"]
+    # A star import or a module __getattr__ may bind anything: "*" keeps the check from failing.
+    assert "*" in top_level_bindings(ast.parse("from m import *\n"))
+    assert "*" in top_level_bindings(ast.parse("def __getattr__(name): pass\n"))
+    assert "*" in top_level_bindings(ast.parse("try:\n    def run(): pass\nexcept ImportError:\n    pass\n"))
+
+
 def test_imported_names_reports_a_syntax_error_as_bad_input():
     with pytest.raises(PipelineError, match="cannot parse"):
         imported_names(b"def broken(:\n", "m", False, "m.py")

@@ -98,13 +98,14 @@ def test_bad_pipeline_yaml(toy, case):
         assert fragment in message, f"{case}: {fragment!r} not in {message!r}"
 
 
-def test_missing_function_in_an_importable_module_fails_at_run_with_exit_2(toy):
-    from singer.pipeline.engine import exit_code, run_pipeline
+def test_missing_function_in_an_importable_module_fails_before_any_stage(toy):
+    """Found statically (the module's top-level names, parsed not imported) before the run
+    starts, so no upstream stage runs first and no run record is written."""
+    from singer.pipeline.engine import run_pipeline
 
     (toy / "pipeline.yaml").write_text("stages:\n  a:\n    run: stages.toy:no_such_function\n    outs: {t: t.json}\n")
-    results = run_pipeline(toy)
-    assert results[0].status == "failed" and "no function 'no_such_function'" in results[0].error
-    assert exit_code(results) == 2
+    with pytest.raises(PipelineError, match="module has no function 'no_such_function'"):
+        run_pipeline(toy)
 
 
 def test_bad_pipeline_yaml_exits_2_from_the_cli(toy, singer):
