@@ -83,11 +83,11 @@ stages:
     outs: {offline: offline.parquet, hard: hard_branches.json}
 
   iql:
-    foreach:
-      full: {iql.mode: full}
-      head: {iql.mode: head}
+    foreach:  # each variant keys on its own step budget only: a change to one leaves the other cached
+      full: {set: {iql.mode: full}, params: [iql.steps_full]}
+      head: {set: {iql.mode: head}, params: [iql.steps_head]}
     run: stages.iql:run
-    params: [iql, torch_threads]
+    params: [iql.mode, iql.expectile, iql.temperature, iql.gamma, iql.tau, iql.batch_size, iql.lr, torch_threads]
     deps: [failures.offline, dagger@centroid.weights, dagger@centroid.config]
     outs: {weights: policy.safetensors, config: policy.json, losses: losses.parquet}
 

@@ -108,6 +108,8 @@ def _load_scene(args):
         return read_scene(path)
     from singer.sim.room import build_room
 
+    if args.seed < 0:
+        raise _ArgumentError(f"--seed {args.seed}: expected a non-negative integer (numpy seeds are)")
     return build_room(args.seed)
 
 
