@@ -63,7 +63,10 @@ def cmd_run(args) -> int:
             spec = project.spec
             names = spec.resolve_targets(targets) if targets else list(spec.stages)
             forced = set(spec.resolve_targets(force)) if force else set()
-            rows = assess(project, list(dict.fromkeys(names + sorted(forced))), forced)
+            wanted = list(dict.fromkeys(names + sorted(forced)))
+            for name in spec.ancestors(wanted):
+                project.check_run_target(spec.stages[name])  # as a real run would, before anything
+            rows = assess(project, wanted, forced)
             project.close()
             for row in rows:
                 status = "cached" if row.state == "fresh" else "would-run"

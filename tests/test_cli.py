@@ -207,3 +207,13 @@ def test_a_run_target_without_its_function_fails_before_any_stage(toy, singer):
     proc = singer(toy, "run", check=2)
     assert "module has no function 'no_such_stage'" in proc.stderr
     assert proc.stdout.strip() == ""  # make_numbers, upstream of it, did not run either
+
+
+def test_a_renamed_run_function_still_lets_status_and_show_inspect_the_store(toy, singer):
+    """Only commands that would run stages check the run target; inspection keeps working."""
+    singer(toy, "run", check=0)
+    spec = toy / "pipeline.yaml"
+    spec.write_text(spec.read_text().replace("run: stages.toy:square", "run: stages.toy:square_renamed"))
+    assert "run target changed" in singer(toy, "status", check=0).stdout
+    assert singer(toy, "show", "square", check=0).stdout.strip()
+    assert "no function 'square_renamed'" in singer(toy, "run", "--dry-run", check=2).stderr

@@ -30,7 +30,7 @@ from pathlib import Path
 from singer.store.fsutil import atomic_write_text
 from singer.store.hashing import RACY_WINDOW_NS
 
-IMPORT_CACHE_VERSION = 2
+IMPORT_CACHE_VERSION = 3
 _STDLIB = frozenset(sys.stdlib_module_names) | {"__future__", "__main__"}
 
 
@@ -99,22 +99,52 @@ def _parse(source: bytes, filename: str) -> ast.Module:
         raise PipelineError(f"code closure: cannot parse {filename}: {error.msg} (line {error.lineno})") from None
 
 
+# Compound statements whose bodies run at import in some branch: their definitions count.
+_BRANCHING = (ast.If, ast.Try, ast.TryStar, ast.With, ast.AsyncWith, ast.For, ast.AsyncFor, ast.While, ast.Match)
+# Calls through which a module can bind names no statement shows.
+_DYNAMIC_BINDERS = frozenset({"globals", "setattr", "exec", "vars", "__import__"})
+
+
 def top_level_bindings(tree: ast.Module) -> list[str]:
-    """Names a module's top level binds (def, class, assignment, import); "*" when a star
-    import or a module `__getattr__` may bind others, so a check of a name must not fail."""
+    """Names a module's top level may bind: def, class, assignment, import, walrus, in any
+    branch of an if / try / with / for / while / match. "*" when it may bind others the
+    statements do not show (a star import, a module `__getattr__`, a `global` statement, a
+    call of globals / setattr / exec / vars), so a check of a name never fails wrongly."""
     names: set[str] = set()
-    for node in tree.body:
-        if isinstance(node, (ast.FunctionDef, ast.AsyncFunctionDef, ast.ClassDef)):
-            names.add(node.name)
-        elif isinstance(node, (ast.Import, ast.ImportFrom)):
-            for alias in node.names:
-                names.add("*" if alias.name == "*" else alias.asname or alias.name.partition(".")[0])
-        elif isinstance(node, (ast.Assign, ast.AnnAssign, ast.AugAssign)):
-            targets = node.targets if isinstance(node, ast.Assign) else [node.target]
-            for target in targets:
-                names.update(n.id for n in ast.walk(target) if isinstance(n, ast.Name))
-        elif isinstance(node, (ast.If, ast.Try, ast.With, ast.For, ast.While)):
-            names.add("*")  # conditional definitions: too dynamic to judge statically
+
+    def statements(body) -> None:
+        for node in body:
+            if isinstance(node, (ast.FunctionDef, ast.AsyncFunctionDef, ast.ClassDef)):
+                names.add(node.name)
+            elif isinstance(node, (ast.Import, ast.ImportFrom)):
+                for alias in node.names:
+                    names.add("*" if alias.name == "*" else alias.asname or alias.name.partition(".")[0])
+            elif isinstance(node, (ast.Assign, ast.AnnAssign, ast.AugAssign)):
+                targets = node.targets if isinstance(node, ast.Assign) else [node.target]
+                for target in targets:
+                    names.update(n.id for n in ast.walk(target) if isinstance(n, ast.Name))
+            if isinstance(node, _BRANCHING):
+                for field in ("body", "orelse", "finalbody"):
+                    statements(getattr(node, field, []) or [])
+                for handler in getattr(node, "handlers", []) or []:
+                    statements(handler.body)
+                for case in getattr(node, "cases", []) or []:
+                    statements(case.body)
+                if isinstance(node, (ast.For, ast.AsyncFor)):
+                    names.update(n.id for n in ast.walk(node.target) if isinstance(n, ast.Name))
+                if isinstance(node, (ast.With, ast.AsyncWith)):
+                    for item in node.items:
+                        if item.optional_vars is not None:
+                            names.update(n.id for n in ast.walk(item.optional_vars) if isinstance(n, ast.Name))
+
+    statements(tree.body)
+    for node in ast.walk(tree):
+        if isinstance(node, ast.NamedExpr) and isinstance(node.target, ast.Name):
+            names.add(node.target.id)
+        elif isinstance(node, ast.Global):
+            names.add("*")
+        elif isinstance(node, ast.Call) and isinstance(node.func, ast.Name) and node.func.id in _DYNAMIC_BINDERS:
+            names.add("*")
     if "__getattr__" in names:
         names.add("*")
     return sorted(names)

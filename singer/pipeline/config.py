@@ -97,7 +97,7 @@ def _non_finite(data: Any, path: str = "") -> list[tuple[str, float]]:
     return []
 
 
-def _hydra_compose(conf_dir: Path, overrides: list[str]) -> dict:
+def _hydra_compose(conf_dir: Path, overrides: list[str], hint: bool = True) -> dict:
     from hydra import compose, initialize_config_dir
     from hydra.core.global_hydra import GlobalHydra
     from hydra.errors import HydraException
@@ -111,9 +111,9 @@ def _hydra_compose(conf_dir: Path, overrides: list[str]) -> dict:
             cfg = compose(config_name="config", overrides=overrides)
             data = OmegaConf.to_container(cfg, resolve=True)
     except (HydraException, OmegaConfBaseException) as error:
-        missing = re.match(r"Could not override '([^']+)'", str(error))
-        hint = _unknown_key_hint(conf_dir, overrides, missing.group(1)) if missing else None
-        raise PipelineError(f"config: {hint or error}") from None
+        missing = _MISSING_KEY.match(str(error))
+        text = _unknown_key_hint(conf_dir, overrides, missing.group(1)) if hint and missing else None
+        raise PipelineError(f"config: {text or error}") from None
     except ValueError as error:  # Hydra raises plain ValueError for some override mistakes
         raise PipelineError(f"config: {error}") from None
     finally:
@@ -123,6 +123,11 @@ def _hydra_compose(conf_dir: Path, overrides: list[str]) -> dict:
     return data
 
 
+# Hydra's words for an override of a key the config lacks (not a group missing from the
+# defaults list, which says "No match in the defaults list" and rightly suggests +group=...).
+_MISSING_KEY = re.compile(r"Could not override '([^']+)'\.\s*To append to your config use \+")
+
+
 def _unknown_key_hint(conf_dir: Path, overrides: list[str], key: str) -> str | None:
     """'unknown key bc.epoch (did you mean bc.epochs?) ...' for an override of a key the config
     lacks, instead of Hydra's advice to append it with '+' (which the schema then rejects);
@@ -130,10 +135,16 @@ def _unknown_key_hint(conf_dir: Path, overrides: list[str], key: str) -> str | N
     def override_key(text: str) -> str:
         return text.split("=", 1)[0].lstrip("+~")
 
-    try:
-        config = _hydra_compose(conf_dir, [o for o in overrides if override_key(o) != key])
-    except PipelineError:
-        return None
+    unknown = {key}
+    while True:  # drop every unknown key (two typos at once), up to one per override
+        try:
+            config = _hydra_compose(conf_dir, [o for o in overrides if override_key(o) not in unknown], hint=False)
+            break
+        except PipelineError as error:
+            another = _MISSING_KEY.search(str(error))
+            if another is None or another.group(1) in unknown or len(unknown) >= len(overrides):
+                return None
+            unknown.add(another.group(1))
     node: Any = config
     parts = key.split(".")
     for depth, part in enumerate(parts):

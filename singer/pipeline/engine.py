@@ -196,16 +196,22 @@ class Project:
             if self.resolver.file_of(module) is None:
                 raise PipelineError(f"pipeline.yaml: stage '{stage.name}': run module '{module}' is not a Python file "
                                     f"of the project ({self.root})")
-            file, is_package = self.resolver.file_of(module)
-            function = stage.run.split(":", 1)[1]
-            bound = self.import_cache.bindings(file, module, is_package)
-            if function not in bound and "*" not in bound:
-                raise PipelineError(f"pipeline.yaml: stage '{stage.name}': run target '{stage.run}': module has no "
-                                    f"function '{function}' ({self.resolver.relpath(file)} defines no such name)")
             extra_py = [self.root / rel for rel in self._extra_code(stage) if rel.endswith(".py")]
             found = trace(self.resolver, self.import_cache, [module], extra_py)
             self._closure_memo[memo_key] = found
         return found
+
+    def check_run_target(self, stage: Stage) -> None:
+        """Fail (exit 2) when the stage's run module defines no such function, judged from the
+        module's top-level names (parsed, cached by stat, never imported). Only commands that
+        would run stages call it: status, show and export still work for a renamed function."""
+        self.closure(stage)  # the module is a project file (or that error first)
+        module, function = stage.run.split(":", 1)
+        file, is_package = self.resolver.file_of(module)
+        bound = self.import_cache.bindings(file, module, is_package)
+        if function not in bound and "*" not in bound:
+            raise PipelineError(f"pipeline.yaml: stage '{stage.name}': run target '{stage.run}': module has no "
+                                f"function '{function}' ({self.resolver.relpath(file)} defines no such name)")
 
     def _extra_code(self, stage: Stage) -> dict[str, str]:
         """{relpath: sha256} of the files and folders the stage lists in `code:`."""
@@ -621,9 +627,9 @@ class Runner:
             self.echo("left out (engine.skip): " + ", ".join(
                 n if why == "engine.skip" else f"{n} ({why})" for n, why in spec.skipped.items()))
         for name in order:
-            # Every stage's code up front (memoized, parses cached by stat): a run target that
-            # names a missing function fails here, not after its upstream stages have run.
-            self.project.closure(spec.stages[name])
+            # Every run target up front (parses cached by stat): one that names a missing
+            # function fails here, not after its upstream stages have run.
+            self.project.check_run_target(spec.stages[name])
         self.store.root.mkdir(parents=True, exist_ok=True)
         self.store.clean_stale_staging()
         results: dict[str, StageResult] = {}

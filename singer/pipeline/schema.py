@@ -12,8 +12,8 @@ other unions, `Literal[...]`, `list[X]`, `tuple[X, ...]`, `tuple[X, Y]`, `dict[s
 `typing.Any` and nested dataclasses. Bounds come from field metadata, `field(metadata={"ge": 1})`
 with `ge`, `gt`, `le`, `lt`; they apply to every number under the field (list items too). A
 field without a default is required; one with a default may be absent (the default is not
-filled in: the data is only checked). Keys not in the schema are errors. A schema class may
-define `cross_checks(data) -> list[str]` (a staticmethod) for rules across keys; it runs once
+filled in: the data is only checked). Keys not in the schema are errors. The top-level schema
+class may define `cross_checks(data) -> list[str]` (a staticmethod) for rules across keys; it runs once
 the types are right, and its problems are reported like the others.
 """
 

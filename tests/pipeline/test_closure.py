@@ -48,7 +48,17 @@ def test_top_level_bindings_name_what_a_run_target_can_call():
     # A star import or a module __getattr__ may bind anything: "*" keeps the check from failing.
     assert "*" in top_level_bindings(ast.parse("from m import *\n"))
     assert "*" in top_level_bindings(ast.parse("def __getattr__(name): pass\n"))
-    assert "*" in top_level_bindings(ast.parse("try:\n    def run(): pass\nexcept ImportError:\n    pass\n"))
+    # Definitions in any branch of a compound statement count, without giving up on the module.
+    branches = ("try:\n    def a(): pass\nexcept ImportError:\n    def b(): pass\n"
+                "if X:\n    c = 1\nelse:\n    from m import d\n"
+                "match X:\n    case 1:\n        def e(): pass\n"
+                "for f in []:\n    pass\nwith open('x') as g:\n    pass\n(h := 1)\n")
+    found = top_level_bindings(ast.parse(branches))
+    assert {"a", "b", "c", "d", "e", "f", "g", "h"} <= set(found) and "*" not in found
+    # Names bound where no statement shows them.
+    for dynamic in ("def f():\n    global run\n", "globals()['run'] = 1\n", "exec('def run(): pass')\n",
+                    "import sys\nsetattr(sys.modules[__name__], 'run', 1)\n"):
+        assert "*" in top_level_bindings(ast.parse(dynamic)), dynamic
 
 
 def test_imported_names_reports_a_syntax_error_as_bad_input():
