@@ -64,8 +64,7 @@ def cmd_run(args) -> int:
             names = spec.resolve_targets(targets) if targets else list(spec.stages)
             forced = set(spec.resolve_targets(force)) if force else set()
             wanted = list(dict.fromkeys(names + sorted(forced)))
-            for name in spec.ancestors(wanted):
-                project.check_run_target(spec.stages[name])  # as a real run would, before anything
+            project.check_run_targets(spec.ancestors(wanted))  # as a real run would, before anything
             rows = assess(project, wanted, forced)
             project.close()
             for row in rows:

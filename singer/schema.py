@@ -315,12 +315,11 @@ class Config:
         low, high = data["expert"]["altitude_band_m"]
         if low > high:
             problems.append(f"expert.altitude_band_m = [{low}, {high}]: expected low <= high")
-        queries = data["evaluate"].get("queries")
+        queries = [str(q) for q in data["evaluate"].get("queries") or []]
         known = _scene_queries(data["scene"]) if queries else None
-        for query in (queries or []) if known is not None else []:
-            if str(query) not in known:
-                problems.append(f"evaluate.queries: unknown query {str(query)!r}; this scene's targets are "
-                                + ", ".join(repr(q) for q in known))
+        if known is not None:
+            problems += [f"evaluate.queries: unknown query {q!r}; this scene's targets are "
+                         + ", ".join(repr(k) for k in known) for q in queries if q not in known]
         return problems
 
 

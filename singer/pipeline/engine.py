@@ -201,17 +201,20 @@ class Project:
             self._closure_memo[memo_key] = found
         return found
 
-    def check_run_target(self, stage: Stage) -> None:
-        """Fail (exit 2) when the stage's run module defines no such function, judged from the
+    def check_run_targets(self, names: list[str]) -> None:
+        """Fail (exit 2) when a stage's run module defines no such function, judged from the
         module's top-level names (parsed, cached by stat, never imported). Only commands that
-        would run stages call it: status, show and export still work for a renamed function."""
-        self.closure(stage)  # the module is a project file (or that error first)
-        module, function = stage.run.split(":", 1)
-        file, is_package = self.resolver.file_of(module)
-        bound = self.import_cache.bindings(file, module, is_package)
-        if function not in bound and "*" not in bound:
-            raise PipelineError(f"pipeline.yaml: stage '{stage.name}': run target '{stage.run}': module has no "
-                                f"function '{function}' ({self.resolver.relpath(file)} defines no such name)")
+        would run stages call it, before the first one runs: status, show and export still
+        work for a renamed function."""
+        for name in names:
+            stage = self.spec.stages[name]
+            self.closure(stage)  # the module is a project file (or that error first)
+            module, function = stage.run.split(":", 1)
+            file, is_package = self.resolver.file_of(module)
+            bound = self.import_cache.bindings(file, module, is_package)
+            if function not in bound and "*" not in bound:
+                raise PipelineError(f"pipeline.yaml: stage '{stage.name}': run target '{stage.run}': module has no "
+                                    f"function '{function}' ({self.resolver.relpath(file)} defines no such name)")
 
     def _extra_code(self, stage: Stage) -> dict[str, str]:
         """{relpath: sha256} of the files and folders the stage lists in `code:`."""
@@ -626,10 +629,7 @@ class Runner:
         if spec.skipped:
             self.echo("left out (engine.skip): " + ", ".join(
                 n if why == "engine.skip" else f"{n} ({why})" for n, why in spec.skipped.items()))
-        for name in order:
-            # Every run target up front (parses cached by stat): one that names a missing
-            # function fails here, not after its upstream stages have run.
-            self.project.check_run_target(spec.stages[name])
+        self.project.check_run_targets(order)  # a missing function fails before any stage runs
         self.store.root.mkdir(parents=True, exist_ok=True)
         self.store.clean_stale_staging()
         results: dict[str, StageResult] = {}
