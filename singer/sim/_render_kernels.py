@@ -45,6 +45,9 @@ ALPHA_MIN = 1.0 / 255.0
 ALPHA_MAX = 0.99
 TRANSMITTANCE_MIN = 1e-4
 DILATION_PX = 0.3
+# Splats inside a tile's columns skip the per-row span test (`_composite_tile`); a switch so a
+# test can compile the kernel without it and compare the bits.
+SKIP_SPAN_TEST_INSIDE = True
 FOV_CLAMP = 1.3
 
 # Record columns (float32): one row of 16 floats = 64 bytes = one cache line.
@@ -322,8 +325,11 @@ def _exp_nonpositive(power):
     return v * v
 
 
-# Rows of the per-thread tile buffer (TILE rows, ACC_LABELS + L, TILE pixels).
-ACC_TRANS, ACC_DONE, ACC_R, ACC_G, ACC_B, ACC_DEPTH, ACC_LABELS = range(7)
+# Rows of the per-thread tile buffer (TILE rows, ACC_LABELS + L, TILE pixels). A pixel that
+# is done (transmittance would fall under TRANSMITTANCE_MIN, or past the image edge) keeps
+# its transmittance negated in ACC_TRANS: one row less to load and store per blend than a
+# separate flag, and the sign flip is exact, so the output (its absolute value) keeps its bits.
+ACC_TRANS, ACC_R, ACC_G, ACC_B, ACC_DEPTH, ACC_LABELS = range(6)
 
 
 @njit(cache=True, fastmath=FASTMATH, inline="always")
@@ -341,15 +347,13 @@ def _composite_row(acc, ly, label_row, dx0, half_a, row_b, row_power, opacity, c
         power = half_a * dx * dx + row_b * dx + row_power
         a = opacity * _exp_nonpositive(power)
         a = a if a < np.float32(ALPHA_MAX) else np.float32(ALPHA_MAX)
-        trans = acc[ly, ACC_TRANS, i]
-        done = acc[ly, ACC_DONE, i]
-        ok = (power <= np.float32(0.0)) & (a >= np.float32(ALPHA_MIN)) & (done == np.float32(0.0))
+        trans = acc[ly, ACC_TRANS, i]  # negative once the pixel is done (see ACC_TRANS)
+        ok = (power <= np.float32(0.0)) & (a >= np.float32(ALPHA_MIN)) & (trans > np.float32(0.0))
         next_trans = trans - trans * a
         stop = ok & (next_trans < np.float32(TRANSMITTANCE_MIN))
         add = ok & (next_trans >= np.float32(TRANSMITTANCE_MIN))
         w = a * trans if add else np.float32(0.0)
-        acc[ly, ACC_TRANS, i] = next_trans if add else trans
-        acc[ly, ACC_DONE, i] = np.float32(1.0) if stop else done
+        acc[ly, ACC_TRANS, i] = next_trans if add else (-trans if stop else trans)
         acc[ly, ACC_R, i] += w * cr
         acc[ly, ACC_G, i] += w * cg
         acc[ly, ACC_B, i] += w * cb
@@ -375,13 +379,13 @@ def _composite_tile(t, acc, row_alive, used, records, tile_offsets, tile_ids, ti
     y_end = min(y_begin + TILE, height)
     # Label rows are cleared on first use only: a tile usually sees a few labels.
     acc[:, ACC_TRANS, :] = 1.0
-    acc[:, ACC_DONE:ACC_LABELS, :] = 0.0
+    acc[:, ACC_R:ACC_LABELS, :] = 0.0
     used[:] = False
     # Pixels past the image edge start "done" so they never hold the tile open.
     for ly in range(TILE):
         for lx in range(TILE):
             if y_begin + ly >= height or x_begin + lx >= width:
-                acc[ly, ACC_DONE, lx] = 1.0
+                acc[ly, ACC_TRANS, lx] = -1.0
     for ly in range(TILE):
         row_alive[ly] = np.float32(max(0, x_end - x_begin)) if y_begin + ly < height else 0.0
     alive = np.float32((x_end - x_begin) * (y_end - y_begin))
@@ -411,25 +415,31 @@ def _composite_tile(t, acc, row_alive, used, records, tile_offsets, tile_ids, ti
                 acc[:, label_row, :] = 0.0
         dx0 = np.float32(x_begin) - px
         # Row by row, the x interval where power >= power_min (alpha can reach 1/255):
-        # roots of half_a dx^2 + row_b dx + row_power - power_min, widened a little.
+        # roots of half_a dx^2 + row_b dx + row_power - power_min, widened a little. A splat
+        # whose alpha >= 1/255 ellipse lies inside the tile's columns skips that test: the rows
+        # it would drop are ones the splat does not reach, whose blend changes no pixel (every
+        # lane fails alpha >= 1/255, with the 1e-3 margin of `reach` to spare), so only the
+        # square root and divisions go, and the image keeps its bits.
         reach = records[g, R_POWER_MIN] - np.float32(1e-3)
         inv_2a = np.float32(0.5) / half_a
+        span_test = not (SKIP_SPAN_TEST_INSIDE and px - ex >= x_begin and px + ex <= x_begin + TILE - 1)
         for y in range(gy0, gy1):
-            dy = np.float32(y) - py
-            row_b = -cb * dy
-            row_power = half_c * dy * dy
-            disc = row_b * row_b - np.float32(4.0) * half_a * (row_power - reach)
-            if disc < 0.0:
-                continue
-            root = math.sqrt(disc)
-            # inv_2a < 0, so (-row_b + root) * inv_2a is the left end.
-            left = (root - row_b) * inv_2a - dx0 - np.float32(0.01)
-            right = (-root - row_b) * inv_2a - dx0 + np.float32(0.01)
-            if left > TILE - 1 or right < 0.0:
-                continue
             ly = y - y_begin
             if row_alive[ly] == 0.0:
                 continue
+            dy = np.float32(y) - py
+            row_b = -cb * dy
+            row_power = half_c * dy * dy
+            if span_test:
+                disc = row_b * row_b - np.float32(4.0) * half_a * (row_power - reach)
+                if disc < 0.0:
+                    continue
+                root = math.sqrt(disc)
+                # inv_2a < 0, so (-row_b + root) * inv_2a is the left end.
+                left = (root - row_b) * inv_2a - dx0 - np.float32(0.01)
+                right = (-root - row_b) * inv_2a - dx0 + np.float32(0.01)
+                if left > TILE - 1 or right < 0.0:
+                    continue
             finished = _composite_row(acc, ly, label_row, dx0, half_a, row_b, row_power,
                                       opacity, records[g, R_R], records[g, R_G],
                                       records[g, R_B], records[g, R_DEPTH])
@@ -442,7 +452,7 @@ def _composite_tile(t, acc, row_alive, used, records, tile_offsets, tile_ids, ti
         label_weights[y, x_begin:x_end, :] = 0.0
         for x in range(x_begin, x_end):
             lx = x - x_begin
-            trans = acc[ly, ACC_TRANS, lx]
+            trans = abs(acc[ly, ACC_TRANS, lx])
             covered = 1.0 - trans
             rgb[y, x, 0] = min(1.0, max(0.0, acc[ly, ACC_R, lx] + background[0] * trans))
             rgb[y, x, 1] = min(1.0, max(0.0, acc[ly, ACC_G, lx] + background[1] * trans))

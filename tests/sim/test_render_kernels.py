@@ -1,0 +1,107 @@
+"""The compositor's shortcut for splats inside a tile's columns (no per-row span test) gives
+the bits of the kernel that tests every row, on the room and on random scenes."""
+
+from __future__ import annotations
+
+import math
+import types
+
+import numpy as np
+import pytest
+from numba import njit
+
+from singer.sim import _render_kernels as kernels
+from singer.sim import frames
+from singer.sim.camera import Camera
+from singer.sim.render import SplatRenderer
+from singer.sim.room import build_room
+from tests.sim.test_render import make_scene
+from tests.sim.test_render_cull_batch import ROOM_POSES, posed
+
+
+def _compiled_without_shortcut():
+    """`composite_tiles_serial` compiled with SKIP_SPAN_TEST_INSIDE = False: numba freezes a
+    function's globals at compile time, so the copies get their own namespace."""
+    namespace = dict(vars(kernels), SKIP_SPAN_TEST_INSIDE=False)
+
+    def rebuilt(func, **options):
+        py = func.py_func
+        clone = types.FunctionType(py.__code__, namespace, py.__name__ + "_every_row", py.__defaults__, py.__closure__)
+        return njit(fastmath=kernels.FASTMATH, **options)(clone)
+
+    # The helpers are inlined or called by name: each copy must see the others' copies.
+    namespace["_composite_row"] = rebuilt(kernels._composite_row, inline="always")
+    namespace["_composite_tile"] = rebuilt(kernels._composite_tile)
+    return rebuilt(kernels.composite_tiles_serial)
+
+
+@pytest.fixture(scope="module")
+def every_row():
+    return _compiled_without_shortcut()
+
+
+def _composite_both(renderer: SplatRenderer, state: np.ndarray, every_row, labels: bool):
+    """(with the shortcut, testing every row): rgb, depth, alpha, label weights of one frame,
+    from the same projected and binned splats."""
+    k = kernels
+    cam = renderer.camera
+    cam_pos, r_wc = frames.camera_pose(state)
+    r_cw = np.ascontiguousarray(r_wc.T)
+    n = renderer.means.shape[0]
+    ids = np.arange(n, dtype=np.int32)
+    records = np.zeros((max(n, 1), k.RECORD_WIDTH), np.float32)
+    depth = np.zeros(max(n, 1), np.float32)
+    rects = np.zeros((max(n, 1), 4), np.int32)
+    counts = np.zeros(max(n, 1), np.int32)
+    entries = k.project_gaussians_serial(ids, n, 1, renderer.means, renderer.cov3d, renderer.opacity,
+                                         renderer.power_min, renderer.colors, renderer.sh, renderer.sh_degree,
+                                         renderer.labels, r_cw, cam_pos, renderer._intrinsics, cam.width,
+                                         cam.height, renderer.near, cam.far, renderer._tiles_x, renderer._tiles_y,
+                                         records, depth, rects, counts)
+    num_tiles = renderer._tiles_x * renderer._tiles_y
+    tile_offsets = np.zeros(num_tiles + 1, np.int64)
+    tile_ids = np.zeros(max(entries, 1), np.int32)
+    k.bin_gaussians(counts, rects, depth.view(np.uint32), n, renderer._tiles_x, np.zeros(max(n, 1), np.int64),
+                    np.zeros(max(n, 1), np.int64), np.zeros(2048, np.int64), tile_offsets,
+                    np.zeros(num_tiles, np.int64), tile_ids)
+    n_labels = len(renderer.scene.label_names) if labels else 0
+    outputs = []
+    for composite in (k.composite_tiles_serial, every_row):
+        out = (np.zeros((cam.height, cam.width, 3), np.float32), np.zeros((cam.height, cam.width), np.float32),
+               np.zeros((cam.height, cam.width), np.float32),
+               np.zeros((cam.height, cam.width, n_labels), np.float32))
+        scratch = np.zeros((1, k.TILE, k.ACC_LABELS + n_labels, k.TILE), np.float32)
+        composite(records, tile_offsets, tile_ids, renderer._tile_order, renderer._tiles_x, renderer.background,
+                  out[0], out[1], out[2], out[3], scratch, np.zeros((1, k.TILE), np.float32),
+                  np.zeros((1, max(n_labels, 1)), np.bool_))
+        outputs.append(out)
+    return outputs
+
+
+def _assert_same_bits(pair, what):
+    for name, a, b in zip(("rgb", "depth", "alpha", "label_weights"), *pair):
+        assert np.array_equal(a.view(np.uint32), b.view(np.uint32)), f"{what}: {name} differs"
+
+
+@pytest.mark.parametrize("size", [(64, 36), (160, 90)])
+def test_shortcut_keeps_the_bits_on_the_room(every_row, size):
+    renderer = SplatRenderer(build_room(0), Camera.scaled(*size), threads=1)
+    rng = np.random.default_rng(7)
+    states = list(ROOM_POSES.values())
+    for _ in range(12):  # flight-like hovers in the room's free middle
+        states.append(posed(rng.uniform([1.0, 1.0, 0.6], [7.0, 5.0, 2.2]), rng.uniform(-math.pi, math.pi),
+                            pitch=rng.uniform(-0.3, 0.3), roll=rng.uniform(-0.3, 0.3)))
+    for i, state in enumerate(states):
+        _assert_same_bits(_composite_both(renderer, state, every_row, labels=i % 2 == 0), f"room pose {i}")
+
+
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_shortcut_keeps_the_bits_on_random_scenes(every_row, seed):
+    # Random scenes put splats of every size and tilt at every offset to the tile grid.
+    scene = make_scene(seed, 3000, sh_degree=seed % 3)
+    renderer = SplatRenderer(scene, Camera.scaled(64, 36), threads=1)
+    rng = np.random.default_rng(seed)
+    for i in range(6):
+        yaw, pitch = rng.uniform(-0.4, 0.4, size=2)
+        _assert_same_bits(_composite_both(renderer, posed([0.0, 0.0, 0.0], yaw, pitch=pitch), every_row,
+                                          labels=i % 2 == 1), f"seed {seed} view {i}")
