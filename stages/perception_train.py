@@ -89,10 +89,13 @@ def run(ctx):
     # The absent regime's queries too, so no worker loads the text model to embed them.
     texts = list(scene.label_names) + [q for q in queries + list(scene.absent_queries) if q not in scene.label_names]
     save_embeddings(ctx.output("embeddings"), texts, encoder.embed(texts))
+    # The training's wall time goes to the run record, not the output: the same inputs must give
+    # the same bytes (`singer reproduce` compares them).
+    train_seconds = metrics.pop("train_seconds")
     ctx.output("metrics").write_text(json.dumps(metrics, sort_keys=True, indent=1))
     scalars = {k: v for k, v in metrics.items() if isinstance(v, (int, float)) and not isinstance(v, bool)}
-    ctx.summary.update(scalars)
-    ctx.log.info("segmenter: %s", scalars)
+    ctx.summary.update(scalars, train_seconds=train_seconds)
+    ctx.log.info("segmenter: %s (trained in %.1f s)", scalars, train_seconds)
 
 
 def _epoch_logger(ctx):

@@ -182,6 +182,13 @@ def test_rerun_is_cached_and_lineage_reaches_every_upstream_stage(tiny_run):
     assert table and all(inputs[name] == digest.strip("`") for name, digest in table)
 
 
+def test_the_segmenter_stage_reproduces_byte_for_byte(tiny_run):
+    # Its metrics once carried the training's wall time, so no rerun gave the same bytes.
+    project, _ = tiny_run
+    result = json.loads(singer(project, "reproduce", "perception_train", "profile=tiny", "--json").stdout)
+    assert result["identical"] is True, result
+
+
 def test_changing_bc_epochs_reruns_only_bc_and_what_depends_on_it(tiny_run):
     """The ablation workflow: one value changed, and exactly bc and what reads it go stale.
     The whole pipeline's plan comes from a dry run (what the keys say); bc@plain then really
