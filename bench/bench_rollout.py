@@ -18,6 +18,13 @@ comes from the best-B row (torch, features and dynamics run on one thread, so wa
 time). `steps_per_s_without_compositing` is the core count over the per-step core time
 with compositing taken as free, `steps_per_s_without_rendering` with the whole renderer
 free: upper bounds of what faster compositing alone, or any renderer, could reach.
+
+`coarser_scenes`: the best-B row again on the room built at half and a quarter of its
+Gaussian density (`scene.density`): what a coarser level of detail for the 64x36 view would
+buy. Its images differ from the default room's, so it is a what-if, not the goal's row.
+
+Every row first flies one untimed batch of its size: the first batch of a new size grows the
+renderer's scratch and makes oneDNN build primitives for the new shape.
 """
 
 from __future__ import annotations
@@ -30,8 +37,9 @@ GOAL_STEPS_PER_S = 870.0
 BEFORE_STEPS_PER_S = 87.0  # the one-episode loop (fly_policy) before batching, same machine
 
 
-def _world(width: int, height: int, threads: int, max_steps: int, seed: int = 0):
-    """(fly(size, timings) -> steps): the room, an untrained SV-Net and the learned segmenter."""
+def _world(width: int, height: int, threads: int, max_steps: int, seed: int = 0, density: float = 1.0):
+    """(fly(size, timings) -> steps): the room (built at `density`), an untrained SV-Net and
+    the learned segmenter."""
     import torch
 
     from singer.learn.rollout import fly_policy_batch
@@ -47,7 +55,7 @@ def _world(width: int, height: int, threads: int, max_steps: int, seed: int = 0)
 
     torch.set_num_threads(1)
     torch.manual_seed(0)
-    scene = build_room(0)
+    scene = build_room(0, density=density)
     field = DistanceField.from_scene(scene)
     camera = Camera.scaled(width, height)
     renderer = SplatRenderer(scene, camera, threads=threads)
@@ -117,6 +125,39 @@ def _ceiling(fly, size: int, row: dict, max_frames: int = 400) -> dict:
             "steps_per_s_without_rendering": round(cores * 1e3 / other_ms, 1)}
 
 
+def _time_batches(fly, size: int, steps_per_run: int) -> dict:
+    """Episode-steps/s of batches of `size` until `steps_per_run` steps, with ms per step per part,
+    after one untimed batch of that size (scratch buffers grow and oneDNN builds its primitives
+    for a new shape on the first one: at B = 64 one batch is about all of `steps_per_run`)."""
+    fly(size)
+    steps, seconds = 0, 0.0
+    parts: dict = {}
+    while steps < steps_per_run:
+        t0 = time.perf_counter()
+        steps += fly(size, parts)
+        seconds += time.perf_counter() - t0
+    return {"steps": steps, "steps_per_s": round(steps / seconds, 1), "ms_per_step": round(seconds / steps * 1e3, 3),
+            **{f"{part}_ms_per_step": round(value / steps * 1e3, 3) for part, value in parts.items()}}
+
+
+def _coarser_scenes(size: int, row: dict, width: int, height: int, threads: int, max_steps: int,
+                    steps_per_run: int, densities=(0.5, 0.25)) -> dict:
+    """The best-B row (`row`) again with the room built at lower Gaussian densities (fewer,
+    larger splats; `scene.density`): what a coarser scene level for the policy's view would buy.
+    Those images differ from the default room's, so this is a what-if, never the goal's row.
+    `steps_per_s_with_best_row_rest`: this render time per step with the rest of the step taken
+    from `row`, since the torch parts' time drifts with this shared machine's load between rows
+    (it does not depend on the images)."""
+    rest_ms = row["ms_per_step"] - row["render_ms_per_step"]
+    out = {}
+    for density in densities:
+        fly = _world(width, height, threads, max_steps, density=density)
+        timed = _time_batches(fly, size, steps_per_run)
+        out[str(density)] = {"gaussians": int(fly.scene.means.shape[0]), **timed,
+                             "steps_per_s_with_best_row_rest": round(1e3 / (timed["render_ms_per_step"] + rest_ms), 1)}
+    return out
+
+
 def _worker(size, width, height, max_steps, steps_per_run, seed, barrier, results):
     """One rollout worker as the stages run them: one thread for torch and the renderer."""
     fly = _world(width, height, 1, max_steps, seed)
@@ -150,25 +191,15 @@ def _two_workers(size: int, width: int, height: int, max_steps: int, steps_per_r
     return {"steps": steps, "wall_s": round(wall, 2), "steps_per_s": round(steps / wall, 1)}
 
 
-def main(width: int = 64, height: int = 36, batch_sizes=(1, 8, 32, 64), steps_per_run: int = 1500,
+def main(width: int = 64, height: int = 36, batch_sizes=(1, 8, 32, 64), steps_per_run: int = 3000,
          max_steps: int = 60, threads: int = 2, worker_batches=(8, 32)) -> dict:
     fly = _world(width, height, threads, max_steps)
     fly(4)  # warm-up: JIT, first calls
-    rows = {}
-    for size in batch_sizes:
-        steps, seconds = 0, 0.0
-        parts: dict = {}
-        while steps < steps_per_run:
-            t0 = time.perf_counter()
-            steps += fly(size, parts)
-            seconds += time.perf_counter() - t0
-        rows[str(size)] = {
-            "steps": steps, "steps_per_s": round(steps / seconds, 1), "ms_per_step": round(seconds / steps * 1e3, 3),
-            **{f"{part}_ms_per_step": round(value / steps * 1e3, 3) for part, value in parts.items()},
-        }
+    rows = {str(size): _time_batches(fly, size, steps_per_run) for size in batch_sizes}
     workers = {str(size): _two_workers(size, width, height, max_steps, steps_per_run // 2) for size in worker_batches}
     best = max(rows, key=lambda b: rows[b]["steps_per_s"])
     ceiling = _ceiling(fly, int(best), rows[best])
+    coarser = _coarser_scenes(int(best), rows[best], width, height, threads, max_steps, steps_per_run)
     best_workers = max(workers, key=lambda b: workers[b]["steps_per_s"]) if workers else None
     top = max([rows[best]["steps_per_s"]] + [w["steps_per_s"] for w in workers.values()])
     return {"resolution": [width, height], "render_threads": threads, "torch_threads": 1, "batches": rows,
@@ -176,7 +207,8 @@ def main(width: int = 64, height: int = 36, batch_sizes=(1, 8, 32, 64), steps_pe
             "best_two_workers_batch": int(best_workers) if best_workers else None,
             "best_two_workers_steps_per_s": workers[best_workers]["steps_per_s"] if best_workers else None,
             "b1_steps_per_s": rows.get("1", {}).get("steps_per_s"), "before_steps_per_s": BEFORE_STEPS_PER_S,
-            "goal_steps_per_s": GOAL_STEPS_PER_S, "meets_goal": top >= GOAL_STEPS_PER_S, "ceiling": ceiling}
+            "goal_steps_per_s": GOAL_STEPS_PER_S, "meets_goal": top >= GOAL_STEPS_PER_S, "ceiling": ceiling,
+            "gaussians": int(fly.scene.means.shape[0]), "coarser_scenes": coarser}
 
 
 if __name__ == "__main__":
