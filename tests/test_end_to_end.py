@@ -185,8 +185,9 @@ def test_rerun_is_cached_and_lineage_reaches_every_upstream_stage(tiny_run):
 def test_the_segmenter_stage_reproduces_byte_for_byte(tiny_run):
     # Its metrics once carried the training's wall time, so no rerun gave the same bytes.
     project, _ = tiny_run
-    result = json.loads(singer(project, "reproduce", "perception_train", "profile=tiny", "--json").stdout)
-    assert result["identical"] is True, result
+    proc = singer(project, "reproduce", "perception_train", "profile=tiny", "--json", check=False)
+    result = json.loads(proc.stdout)
+    assert proc.returncode == 0 and result["identical"] is True, result
 
 
 def test_changing_bc_epochs_reruns_only_bc_and_what_depends_on_it(tiny_run):

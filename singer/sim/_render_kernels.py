@@ -418,11 +418,15 @@ def _composite_tile(t, acc, row_alive, used, records, tile_offsets, tile_ids, ti
         # roots of half_a dx^2 + row_b dx + row_power - power_min, widened a little. A splat
         # whose alpha >= 1/255 ellipse lies inside the tile's columns skips that test: the rows
         # it would drop are ones the splat does not reach, whose blend changes no pixel (every
-        # lane fails alpha >= 1/255, with the 1e-3 margin of `reach` to spare), so only the
-        # square root and divisions go, and the image keeps its bits.
-        reach = records[g, R_POWER_MIN] - np.float32(1e-3)
-        inv_2a = np.float32(0.5) / half_a
+        # lane fails alpha >= 1/255, with the 1e-3 margin of `reach` to spare; DILATION_PX > 0
+        # keeps the terms of `power` small enough for float32 rounding to stay well inside it),
+        # so only a square root and a few multiplies a row go, and the image keeps its bits.
         span_test = not (SKIP_SPAN_TEST_INSIDE and px - ex >= x_begin and px + ex <= x_begin + TILE - 1)
+        reach = np.float32(0.0)
+        inv_2a = np.float32(0.0)
+        if span_test:
+            reach = records[g, R_POWER_MIN] - np.float32(1e-3)
+            inv_2a = np.float32(0.5) / half_a
         for y in range(gy0, gy1):
             ly = y - y_begin
             if row_alive[ly] == 0.0:

@@ -105,3 +105,63 @@ def test_shortcut_keeps_the_bits_on_random_scenes(every_row, seed):
         yaw, pitch = rng.uniform(-0.4, 0.4, size=2)
         _assert_same_bits(_composite_both(renderer, posed([0.0, 0.0, 0.0], yaw, pitch=pitch), every_row,
                                           labels=i % 2 == 1), f"seed {seed} view {i}")
+
+
+def _margin_splats(seed: int, count: int = 48) -> tuple[np.ndarray, int]:
+    """Records of `count` splats inside one 16x16 tile, each with a top or bottom row inside
+    the margin of its y extent: a row the span test drops (its peak exponent is under the
+    reach) but that the shortcut blends. Returns (records, how many rows the test drops)."""
+    k = kernels
+    rng = np.random.default_rng(seed)
+    records = np.zeros((count, k.RECORD_WIDTH), np.float32)
+    dropped = 0
+    for i in range(count):
+        while True:
+            a, c = rng.uniform(0.3, 3.0, size=2)
+            b = rng.uniform(-0.9, 0.9) * math.sqrt(a * c)
+            opacity = float(np.float32(rng.choice([rng.uniform(1.02 / 255, 0.05), rng.uniform(0.05, 0.99)])))
+            power_min = np.float32(math.log(1.0 / (255.0 * opacity)))
+            reach = -2.0 * float(power_min)
+            ex = math.sqrt(reach * a) * 1.0001 + 1e-3
+            ey = math.sqrt(reach * c) * 1.0001 + 1e-3
+            # A row at distance d from the centre peaks at -d^2 / (2 c): under the test's reach
+            # (power_min - 1e-3) from `low` on, yet inside the y extent `ey` the kernel iterates.
+            low = math.sqrt(c * (reach + 2e-3)) * 1.00001
+            if ex < 7.0 and ey < 7.0 and low < ey * 0.99999:
+                break
+        row = int(rng.integers(1, 15))
+        d = 0.5 * (low + ey * 0.99999)
+        py = row + d if rng.random() < 0.5 else row - d
+        px = rng.uniform(ex, 15.0 - ex)
+        det = a * c - b * b
+        records[i, [k.R_PX, k.R_PY, k.R_CA, k.R_CB, k.R_CC, k.R_OPACITY]] = px, py, c / det, -b / det, a / det, opacity
+        records[i, [k.R_R, k.R_G, k.R_B]] = rng.uniform(0.0, 1.0, size=3)
+        records[i, [k.R_DEPTH, k.R_LABEL, k.R_EX, k.R_EY, k.R_POWER_MIN]] = (
+            rng.uniform(0.5, 5.0), i % 2, ex, ey, power_min)
+        # The span test as the kernel computes it, in float32, on that row.
+        r = records[i]
+        half_a, half_c = np.float32(-0.5) * r[k.R_CA], np.float32(-0.5) * r[k.R_CC]
+        dy = np.float32(row) - r[k.R_PY]
+        row_b, row_power = -r[k.R_CB] * dy, half_c * dy * dy
+        test_reach = r[k.R_POWER_MIN] - np.float32(1e-3)
+        dropped += int(row_b * row_b - np.float32(4.0) * half_a * (row_power - test_reach) < 0.0)
+    return records, dropped
+
+
+@pytest.mark.parametrize("seed", [0, 1])
+def test_rows_the_span_test_drops_change_nothing(every_row, seed):
+    k = kernels
+    records, dropped = _margin_splats(seed)
+    assert dropped >= len(records) // 2  # the rows the shortcut blends and the test would drop
+    order = np.random.default_rng(seed).permutation(len(records)).astype(np.int32)
+    tile_offsets = np.array([0, len(records)], np.int64)
+    results = []
+    for composite in (k.composite_tiles_serial, every_row):
+        out = (np.zeros((16, 16, 3), np.float32), np.zeros((16, 16), np.float32), np.zeros((16, 16), np.float32),
+               np.zeros((16, 16, 2), np.float32))
+        composite(records, tile_offsets, order, np.zeros(1, np.int64), 1, np.array([0.2, 0.3, 0.4], np.float32),
+                  *out, np.zeros((1, k.TILE, k.ACC_LABELS + 2, k.TILE), np.float32), np.zeros((1, k.TILE), np.float32),
+                  np.zeros((1, 2), np.bool_))
+        results.append(out)
+    assert results[0][2].max() > 0.0  # the splats were drawn
+    _assert_same_bits(results, f"margin splats, seed {seed}")
