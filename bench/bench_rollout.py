@@ -3,24 +3,28 @@
 Flies the embedded room with an untrained SV-Net (speed does not depend on the weights) and
 the learned segmenter backend at the small profile's resolution, through
 `fly_policy_batch`, the code path DAgger, failure collection and evaluation use: B drones in
-lockstep from B different starts in the seen region. One torch thread, as in a rollout
-worker; the renderer gets `threads` numba threads (2 = both cores of this machine when the
-batch runs in one process). Reports episode-steps/s at each B, with ms per step for each part,
-and `two_workers`: two single-threaded worker processes flying at once, the way the stages'
-pool runs them on 2 cores.
+lockstep from B different starts in the seen region. In one process the renderer and torch
+both get `threads` threads (2 = both cores of this machine). Reports episode-steps/s at each
+B, with ms per step for each part, and `two_workers`: two single-threaded worker processes
+flying at once, the way the stages' pool runs them on 2 cores.
+
+torch's thread count is set again after every render call. numba's OpenMP layer and torch
+share the process's OpenMP thread count, and a parallel render can leave it at the
+renderer's: before this was pinned, a row's torch ran on 2 threads or on 1 depending on what
+the process had flown before. (The stages render on one thread, with numba's serial builds,
+so their torch thread count is the one they set.)
 
 Goal (issue 12): >= 870 steps/s at the best B, 10x the 87 steps/s of the one-episode loop.
 
 `ceiling`: what the measured parts allow on this machine's cores. The rollout's own frames
 are recorded at the best B and split into the renderer's phases (cull, project, bin,
 composite; 1 thread, `bench_render.bench_phases`); the per-step time of everything else
-comes from the best-B row (torch, features and dynamics run on one thread, so wall = core
-time). `steps_per_s_without_compositing` is the core count over the per-step core time
+comes from that same flight, flown with torch on one thread (so wall = core time). `steps_per_s_without_compositing` is the core count over the per-step core time
 with compositing taken as free, `steps_per_s_without_rendering` with the whole renderer
 free: upper bounds of what faster compositing alone, or any renderer, could reach.
 
-`coarser_scenes`: the best-B row again on the room built at half and a quarter of its
-Gaussian density (`scene.density`): what a coarser level of detail for the 64x36 view would
+`coarser_scenes`: the best-B row again (same thread counts) on the room built at half and a
+quarter of its Gaussian density (`scene.density`): what a coarser level of detail for the 64x36 view would
 buy. Its images differ from the default room's, so it is a what-if, not the goal's row.
 
 Every row first flies one untimed batch of its size: the first batch of a new size grows the
@@ -39,7 +43,8 @@ BEFORE_STEPS_PER_S = 87.0  # the one-episode loop (fly_policy) before batching, 
 
 def _world(width: int, height: int, threads: int, max_steps: int, seed: int = 0, density: float = 1.0):
     """(fly(size, timings) -> steps): the room (built at `density`), an untrained SV-Net and
-    the learned segmenter."""
+    the learned segmenter; torch gets as many threads as the renderer (`threads`) unless
+    `fly` is told otherwise."""
     import torch
 
     from singer.learn.rollout import fly_policy_batch
@@ -76,10 +81,13 @@ def _world(width: int, height: int, threads: int, max_steps: int, seed: int = 0,
             queries.append(target.query)
         return episodes, queries
 
-    def fly(size: int, timings: dict | None = None, record: list | None = None) -> int:
-        """Fly `size` drones; `record` (a list) receives the (B, 10) states of every render call."""
+    def fly(size: int, timings: dict | None = None, record: list | None = None, torch_threads: int | None = None) -> int:
+        """Fly `size` drones; `record` (a list) receives the (B, 10) states of every render call.
+        torch runs on `torch_threads` (default: the renderer's thread count), set again after
+        every render call: numba's OpenMP layer and torch share the process's OpenMP thread
+        count, and a parallel render can leave it at the renderer's."""
         episodes, queries = fleet(size)
-        view = renderer if record is None else _RecordingRenderer(renderer, record)
+        view = _PinnedTorchThreads(renderer, threads if torch_threads is None else torch_threads, record)
         logs = fly_policy_batch(episodes, model, backend, queries, renderer=view, timings=timings)
         return sum(len(log.times) for log in logs)
 
@@ -87,39 +95,55 @@ def _world(width: int, height: int, threads: int, max_steps: int, seed: int = 0,
     return fly
 
 
-class _RecordingRenderer:
-    """A renderer that keeps the states it was asked to render (the rollout's own frames)."""
+class _PinnedTorchThreads:
+    """The renderer, with torch's thread count set to `torch_threads` after every render call;
+    `record` (a list, or None) keeps the states it was asked to render (the rollout's own frames)."""
 
-    def __init__(self, renderer, record: list):
+    def __init__(self, renderer, torch_threads: int, record: list | None = None):
+        import torch
+
         self._renderer = renderer
+        self._torch = torch
+        self._threads = int(torch_threads)
         self._record = record
+        torch.set_num_threads(self._threads)
 
     def render_states(self, states, *args, **kwargs):
-        self._record.append(np.array(states, dtype=np.float64))
-        return self._renderer.render_states(states, *args, **kwargs)
+        if self._record is not None:
+            self._record.append(np.array(states, dtype=np.float64))
+        try:
+            return self._renderer.render_states(states, *args, **kwargs)
+        finally:
+            self._torch.set_num_threads(self._threads)
+
+    def __getattr__(self, name):
+        return getattr(self._renderer, name)
 
     def __getattr__(self, name):
         return getattr(self._renderer, name)
 
 
-def _ceiling(fly, size: int, row: dict, max_frames: int = 400) -> dict:
+def _ceiling(fly, size: int, max_frames: int = 400) -> dict:
     """Upper bounds on steps/s from the measured parts (see the module docstring)."""
     import os
 
     from bench.bench_render import bench_phases
 
     record: list = []
-    fly(size, record=record)
+    parts: dict = {}
+    steps = fly(size, parts, record, torch_threads=1)  # one thread each: wall time = core time
+    other_ms = sum(v for k, v in parts.items() if k != "render") / steps * 1e3
     states = np.concatenate(record)
     states = states[:: max(1, len(states) // max_frames)][:max_frames]
     phases = bench_phases(fly.scene, states)
     ms = phases["ms_per_frame"]
-    other_ms = row["ms_per_step"] - row["render_ms_per_step"]
     without_compositing = other_ms + ms["cull"] + ms["project"] + ms["bin"]
     cores = os.cpu_count() or 1
     return {"batch": size, "frames": len(states), "render_phases_ms_per_frame": ms,
             "render_counts": {k: v for k, v in phases.items() if k.startswith("mean_")},
-            "other_core_ms_per_step": round(other_ms, 3), "cores": cores,
+            "other_core_ms_per_step": round(other_ms, 3),
+            "other_core_ms_per_step_by_part": {k: round(v / steps * 1e3, 3) for k, v in parts.items() if k != "render"},
+            "cores": cores,
             "core_ms_per_step_without_compositing": round(without_compositing, 3),
             "steps_per_s_without_compositing": round(cores * 1e3 / without_compositing, 1),
             "steps_per_s_without_rendering": round(cores * 1e3 / other_ms, 1)}
@@ -146,8 +170,8 @@ def _coarser_scenes(size: int, row: dict, width: int, height: int, threads: int,
     larger splats; `scene.density`): what a coarser scene level for the policy's view would buy.
     Those images differ from the default room's, so this is a what-if, never the goal's row.
     `steps_per_s_with_best_row_rest`: this render time per step with the rest of the step taken
-    from `row`, since the torch parts' time drifts with this shared machine's load between rows
-    (it does not depend on the images)."""
+    from `row`: the torch parts do the same work on any images, so this takes out the shared
+    machine's drift between rows."""
     rest_ms = row["ms_per_step"] - row["render_ms_per_step"]
     out = {}
     for density in densities:
@@ -198,11 +222,11 @@ def main(width: int = 64, height: int = 36, batch_sizes=(1, 8, 32, 64), steps_pe
     rows = {str(size): _time_batches(fly, size, steps_per_run) for size in batch_sizes}
     workers = {str(size): _two_workers(size, width, height, max_steps, steps_per_run // 2) for size in worker_batches}
     best = max(rows, key=lambda b: rows[b]["steps_per_s"])
-    ceiling = _ceiling(fly, int(best), rows[best])
+    ceiling = _ceiling(fly, int(best))
     coarser = _coarser_scenes(int(best), rows[best], width, height, threads, max_steps, steps_per_run)
     best_workers = max(workers, key=lambda b: workers[b]["steps_per_s"]) if workers else None
     top = max([rows[best]["steps_per_s"]] + [w["steps_per_s"] for w in workers.values()])
-    return {"resolution": [width, height], "render_threads": threads, "torch_threads": 1, "batches": rows,
+    return {"resolution": [width, height], "render_threads": threads, "torch_threads": threads, "batches": rows,
             "two_workers": workers, "best_batch": int(best), "best_steps_per_s": rows[best]["steps_per_s"],
             "best_two_workers_batch": int(best_workers) if best_workers else None,
             "best_two_workers_steps_per_s": workers[best_workers]["steps_per_s"] if best_workers else None,
