@@ -108,7 +108,9 @@ class NavBatch:
       sensor_noise_std, model_noise_std, params, episode_kwargs: passed to `Episode`
           (defaults: Episode's).
       render_threads: numba threads of the renderer (1: serial kernels, safe in forked
-          workers such as gymnasium's AsyncVectorEnv).
+          workers such as gymnasium's AsyncVectorEnv). Above 1, numba's OpenMP layer shares
+          the process's OpenMP thread count with torch, and a render can leave torch on
+          `render_threads` threads: set torch's count again after stepping if it matters.
     """
 
     def __init__(self, num_envs: int, *, scene: Scene | None = None, field: DistanceField | None = None,
