@@ -164,21 +164,15 @@ def _time_batches(fly, size: int, steps_per_run: int) -> dict:
             **{f"{part}_ms_per_step": round(value / steps * 1e3, 3) for part, value in parts.items()}}
 
 
-def _coarser_scenes(size: int, row: dict, width: int, height: int, threads: int, max_steps: int,
-                    steps_per_run: int, densities=(0.5, 0.25)) -> dict:
-    """The best-B row (`row`) again with the room built at lower Gaussian densities (fewer,
-    larger splats; `scene.density`): what a coarser scene level for the policy's view would buy.
-    Those images differ from the default room's, so this is a what-if, never the goal's row.
-    `steps_per_s_with_best_row_rest`: this render time per step with the rest of the step taken
-    from `row`: the torch parts do the same work on any images, so this takes out the shared
-    machine's drift between rows."""
-    rest_ms = row["ms_per_step"] - row["render_ms_per_step"]
+def _coarser_scenes(size: int, width: int, height: int, threads: int, max_steps: int, steps_per_run: int,
+                    densities=(0.5, 0.25)) -> dict:
+    """The best-B row again with the room built at lower Gaussian densities (fewer, larger
+    splats; `scene.density`): what a coarser scene level for the policy's view would buy.
+    Those images differ from the default room's, so this is a what-if, never the goal's row."""
     out = {}
     for density in densities:
         fly = _world(width, height, threads, max_steps, density=density)
-        timed = _time_batches(fly, size, steps_per_run)
-        out[str(density)] = {"gaussians": int(fly.scene.means.shape[0]), **timed,
-                             "steps_per_s_with_best_row_rest": round(1e3 / (timed["render_ms_per_step"] + rest_ms), 1)}
+        out[str(density)] = {"gaussians": int(fly.scene.means.shape[0]), **_time_batches(fly, size, steps_per_run)}
     return out
 
 
@@ -223,7 +217,7 @@ def main(width: int = 64, height: int = 36, batch_sizes=(1, 8, 32, 64), steps_pe
     workers = {str(size): _two_workers(size, width, height, max_steps, steps_per_run // 2) for size in worker_batches}
     best = max(rows, key=lambda b: rows[b]["steps_per_s"])
     ceiling = _ceiling(fly, int(best))
-    coarser = _coarser_scenes(int(best), rows[best], width, height, threads, max_steps, steps_per_run)
+    coarser = _coarser_scenes(int(best), width, height, threads, max_steps, steps_per_run)
     best_workers = max(workers, key=lambda b: workers[b]["steps_per_s"]) if workers else None
     top = max([rows[best]["steps_per_s"]] + [w["steps_per_s"] for w in workers.values()])
     return {"resolution": [width, height], "render_threads": threads, "torch_threads": threads, "batches": rows,

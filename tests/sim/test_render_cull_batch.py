@@ -62,8 +62,9 @@ def assert_same_frame(a, b, what=""):
         assert np.array_equal(x, y), f"{what}: {name} differs by up to {np.abs(x - y).max()}"
 
 
-def unculled_visible(renderer: SplatRenderer, cam_pos, r_wc) -> np.ndarray:
-    """Indices of the Gaussians the plain projection keeps (tile count > 0)."""
+def project_every_gaussian(renderer: SplatRenderer, cam_pos, r_wc):
+    """(records, depth, rects, tile counts, tile entries) of the plain projection of every
+    Gaussian, unculled, in index order (serial kernel)."""
     k = renderer._kernels
     cam = renderer.camera
     n = renderer.means.shape[0]
@@ -72,12 +73,18 @@ def unculled_visible(renderer: SplatRenderer, cam_pos, r_wc) -> np.ndarray:
     depth = np.zeros(max(n, 1), np.float32)
     rects = np.zeros((max(n, 1), 4), np.int32)
     counts = np.zeros(max(n, 1), np.int32)
-    k.project_gaussians_serial(ids, n, 1, renderer.means, renderer.cov3d, renderer.opacity,
-                               renderer.power_min, renderer.colors, renderer.sh, renderer.sh_degree,
-                               renderer.labels, np.ascontiguousarray(r_wc.T), cam_pos,
-                               renderer._intrinsics, cam.width, cam.height, renderer.near, cam.far,
-                               renderer._tiles_x, renderer._tiles_y, records, depth, rects, counts)
-    return np.flatnonzero(counts[:n] > 0)
+    entries = k.project_gaussians_serial(ids, n, 1, renderer.means, renderer.cov3d, renderer.opacity,
+                                         renderer.power_min, renderer.colors, renderer.sh, renderer.sh_degree,
+                                         renderer.labels, np.ascontiguousarray(r_wc.T), cam_pos,
+                                         renderer._intrinsics, cam.width, cam.height, renderer.near, cam.far,
+                                         renderer._tiles_x, renderer._tiles_y, records, depth, rects, counts)
+    return records, depth, rects, counts, entries
+
+
+def unculled_visible(renderer: SplatRenderer, cam_pos, r_wc) -> np.ndarray:
+    """Indices of the Gaussians the plain projection keeps (tile count > 0)."""
+    counts = project_every_gaussian(renderer, cam_pos, r_wc)[3]
+    return np.flatnonzero(counts[:renderer.means.shape[0]] > 0)
 
 
 def cull_candidates(renderer: SplatRenderer, cam_pos, r_wc) -> np.ndarray:

@@ -16,7 +16,7 @@ from singer.sim.camera import Camera
 from singer.sim.render import SplatRenderer
 from singer.sim.room import build_room
 from tests.sim.test_render import make_scene
-from tests.sim.test_render_cull_batch import ROOM_POSES, posed
+from tests.sim.test_render_cull_batch import ROOM_POSES, posed, project_every_gaussian
 
 
 def _compiled_without_shortcut():
@@ -45,19 +45,8 @@ def _composite_both(renderer: SplatRenderer, state: np.ndarray, every_row, label
     from the same projected and binned splats."""
     k = kernels
     cam = renderer.camera
-    cam_pos, r_wc = frames.camera_pose(state)
-    r_cw = np.ascontiguousarray(r_wc.T)
     n = renderer.means.shape[0]
-    ids = np.arange(n, dtype=np.int32)
-    records = np.zeros((max(n, 1), k.RECORD_WIDTH), np.float32)
-    depth = np.zeros(max(n, 1), np.float32)
-    rects = np.zeros((max(n, 1), 4), np.int32)
-    counts = np.zeros(max(n, 1), np.int32)
-    entries = k.project_gaussians_serial(ids, n, 1, renderer.means, renderer.cov3d, renderer.opacity,
-                                         renderer.power_min, renderer.colors, renderer.sh, renderer.sh_degree,
-                                         renderer.labels, r_cw, cam_pos, renderer._intrinsics, cam.width,
-                                         cam.height, renderer.near, cam.far, renderer._tiles_x, renderer._tiles_y,
-                                         records, depth, rects, counts)
+    records, depth, rects, counts, entries = project_every_gaussian(renderer, *frames.camera_pose(state))
     num_tiles = renderer._tiles_x * renderer._tiles_y
     tile_offsets = np.zeros(num_tiles + 1, np.int64)
     tile_ids = np.zeros(max(entries, 1), np.int32)
