@@ -333,7 +333,7 @@ ACC_TRANS, ACC_R, ACC_G, ACC_B, ACC_DEPTH, ACC_LABELS = range(6)
 
 
 @njit(cache=True, fastmath=FASTMATH, inline="always")
-def _composite_row(acc, ly, label_row, dx0, half_a, row_b, row_power, opacity, cr, cg, cb, z):
+def _composite_row(acc, ly, labelled, label_row, dx0, half_a, row_b, row_power, opacity, cr, cg, cb, z):
     """Blend one splat into the 16 pixels of tile row `ly`; returns how many pixels finished.
 
     Branch-free over a fixed 16 pixels with constant offsets, so LLVM vectorizes it (two
@@ -358,7 +358,7 @@ def _composite_row(acc, ly, label_row, dx0, half_a, row_b, row_power, opacity, c
         acc[ly, ACC_G, i] += w * cg
         acc[ly, ACC_B, i] += w * cb
         acc[ly, ACC_DEPTH, i] += w * z
-        if label_row >= 0:  # loop-invariant: LLVM unswitches it, the label-free loop does less
+        if labelled:  # a constant at each call site (see the call in `_composite_tile`)
             acc[ly, label_row, i] += w
         finished += np.float32(1.0) if stop else np.float32(0.0)
     return finished
@@ -444,9 +444,19 @@ def _composite_tile(t, acc, row_alive, used, records, tile_offsets, tile_ids, ti
                 right = (-root - row_b) * inv_2a - dx0 + np.float32(0.01)
                 if left > TILE - 1 or right < 0.0:
                     continue
-            finished = _composite_row(acc, ly, label_row, dx0, half_a, row_b, row_power,
-                                      opacity, records[g, R_R], records[g, R_G],
-                                      records[g, R_B], records[g, R_DEPTH])
+            # Two call sites, each with a constant `labelled`, so the inlined loop of each is
+            # compiled without the label test. One call with `label_row >= 0` inside the loop
+            # is not always unswitched: on AVX2, LLVM if-converts it into masked loads and
+            # stores (vmaskmovps) that run, and cost, on every blend (27 % of compositing
+            # without labels, on an AMD Zen 2 core).
+            if label_row >= 0:
+                finished = _composite_row(acc, ly, True, label_row, dx0, half_a, row_b, row_power,
+                                          opacity, records[g, R_R], records[g, R_G],
+                                          records[g, R_B], records[g, R_DEPTH])
+            else:
+                finished = _composite_row(acc, ly, False, 0, dx0, half_a, row_b, row_power,
+                                          opacity, records[g, R_R], records[g, R_G],
+                                          records[g, R_B], records[g, R_DEPTH])
             row_alive[ly] -= finished
             alive -= finished
         if alive <= 0.0:
