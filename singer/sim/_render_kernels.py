@@ -18,8 +18,9 @@ Per frame:
    others in the same relative order, so the tile lists and hence every composited pixel
    are bit-for-bit those of the unculled frame.
 3. `composite_tiles` (parallel over tiles): front-to-back compositing, Gaussian-outer and
-   row-inner: each tile row a splat can reach (alpha >= 1/255) is one branch-free 16-pixel
-   loop that LLVM vectorizes, and a tile stops once all its pixels are saturated.
+   row-inner: a splat's alphas on each tile row it can reach (alpha >= 1/255), then its
+   blend into those rows, each a branch-free 16-pixel loop that LLVM vectorizes; a tile
+   stops once all its pixels are saturated.
 
 `render_frames` runs steps 0-3 for a batch of cameras, parallel over frames (each frame
 serial on one thread with its own scratch slot, `_render_frame`), for the closed-loop
@@ -333,22 +334,32 @@ ACC_TRANS, ACC_R, ACC_G, ACC_B, ACC_DEPTH, ACC_LABELS = range(6)
 
 
 @njit(cache=True, fastmath=FASTMATH, inline="always")
-def _composite_row(acc, ly, labelled, label_row, dx0, half_a, row_b, row_power, opacity, cr, cg, cb, z):
-    """Blend one splat into the 16 pixels of tile row `ly`; returns how many pixels finished.
+def _row_alpha(alphas, r, dx0, half_a, row_b, row_power, opacity):
+    """alphas[r, i]: one splat's alpha at pixel i of a tile row (0 where power > 0, which the
+    blend's alpha >= 1/255 test then skips, as it skips pixels the splat does not reach).
 
     Branch-free over a fixed 16 pixels with constant offsets, so LLVM vectorizes it (two
-    8-lane float32 vectors; narrower spans with a runtime start measured slower, as LLVM
-    then unrolls or guards them instead). Pixels the splat does not reach get
-    alpha < 1/255 and are skipped by the same test as the reference.
+    8-lane float32 vectors on AVX2, one on AVX-512; narrower spans with a runtime start
+    measured slower, as LLVM then unrolls or guards them instead).
     """
-    finished = np.float32(0.0)
     for i in range(TILE):
         dx = dx0 + np.float32(i)
         power = half_a * dx * dx + row_b * dx + row_power
         a = opacity * _exp_nonpositive(power)
         a = a if a < np.float32(ALPHA_MAX) else np.float32(ALPHA_MAX)
+        alphas[r, i] = a if power <= np.float32(0.0) else np.float32(0.0)
+
+
+@njit(cache=True, fastmath=FASTMATH, inline="always")
+def _blend_row(acc, ly, alphas, r, labelled, label_row, cr, cg, cb, z):
+    """Blend one splat (its alphas[r]) into the 16 pixels of tile row `ly`; returns how many
+    pixels finished. `labelled` is a constant at each call site, so each inlined copy is
+    compiled without the test (see `_composite_tile`)."""
+    finished = np.float32(0.0)
+    for i in range(TILE):
+        a = alphas[r, i]
         trans = acc[ly, ACC_TRANS, i]  # negative once the pixel is done (see ACC_TRANS)
-        ok = (power <= np.float32(0.0)) & (a >= np.float32(ALPHA_MIN)) & (trans > np.float32(0.0))
+        ok = (a >= np.float32(ALPHA_MIN)) & (trans > np.float32(0.0))
         next_trans = trans - trans * a
         stop = ok & (next_trans < np.float32(TRANSMITTANCE_MIN))
         add = ok & (next_trans >= np.float32(TRANSMITTANCE_MIN))
@@ -358,7 +369,7 @@ def _composite_row(acc, ly, labelled, label_row, dx0, half_a, row_b, row_power, 
         acc[ly, ACC_G, i] += w * cg
         acc[ly, ACC_B, i] += w * cb
         acc[ly, ACC_DEPTH, i] += w * z
-        if labelled:  # a constant at each call site (see the call in `_composite_tile`)
+        if labelled:
             acc[ly, label_row, i] += w
         finished += np.float32(1.0) if stop else np.float32(0.0)
     return finished
@@ -389,6 +400,11 @@ def _composite_tile(t, acc, row_alive, used, records, tile_offsets, tile_ids, ti
     for ly in range(TILE):
         row_alive[ly] = np.float32(max(0, x_end - x_begin)) if y_begin + ly < height else 0.0
     alive = np.float32((x_end - x_begin) * (y_end - y_begin))
+    # One splat's alphas on the rows it reaches, and those rows: every alpha (the long,
+    # dependent exp chain) is computed before any blend, so the rows' chains overlap in the
+    # core instead of each waiting behind the previous row's blend (11 % faster on Zen 2).
+    alphas = np.empty((TILE, TILE), np.float32)
+    rows = np.empty(TILE, np.int64)
     for k in range(tile_offsets[t], tile_offsets[t + 1]):
         g = tile_ids[k]
         px = records[g, R_PX]
@@ -427,6 +443,7 @@ def _composite_tile(t, acc, row_alive, used, records, tile_offsets, tile_ids, ti
         if span_test:
             reach = records[g, R_POWER_MIN] - np.float32(1e-3)
             inv_2a = np.float32(0.5) / half_a
+        n_rows = 0
         for y in range(gy0, gy1):
             ly = y - y_begin
             if row_alive[ly] == 0.0:
@@ -444,19 +461,23 @@ def _composite_tile(t, acc, row_alive, used, records, tile_offsets, tile_ids, ti
                 right = (-root - row_b) * inv_2a - dx0 + np.float32(0.01)
                 if left > TILE - 1 or right < 0.0:
                     continue
-            # Two call sites, each with a constant `labelled`, so the inlined loop of each is
-            # compiled without the label test. One call with `label_row >= 0` inside the loop
-            # is not always unswitched: on AVX2, LLVM if-converts it into masked loads and
-            # stores (vmaskmovps) that run, and cost, on every blend (27 % of compositing
-            # without labels, on an AMD Zen 2 core).
+            _row_alpha(alphas, n_rows, dx0, half_a, row_b, row_power, opacity)
+            rows[n_rows] = ly
+            n_rows += 1
+        red = records[g, R_R]
+        green = records[g, R_G]
+        blue = records[g, R_B]
+        z = records[g, R_DEPTH]
+        for r in range(n_rows):
+            ly = rows[r]
+            # Two call sites, each with a constant `labelled`, so neither inlined loop tests
+            # it. One loop testing `label_row >= 0` is not always unswitched: on AVX2, LLVM
+            # if-converts it into masked loads and stores (vmaskmovps) that run, and cost, on
+            # every blend (27 % of compositing without labels, on an AMD Zen 2 core).
             if label_row >= 0:
-                finished = _composite_row(acc, ly, True, label_row, dx0, half_a, row_b, row_power,
-                                          opacity, records[g, R_R], records[g, R_G],
-                                          records[g, R_B], records[g, R_DEPTH])
+                finished = _blend_row(acc, ly, alphas, r, True, label_row, red, green, blue, z)
             else:
-                finished = _composite_row(acc, ly, False, 0, dx0, half_a, row_b, row_power,
-                                          opacity, records[g, R_R], records[g, R_G],
-                                          records[g, R_B], records[g, R_DEPTH])
+                finished = _blend_row(acc, ly, alphas, r, False, 0, red, green, blue, z)
             row_alive[ly] -= finished
             alive -= finished
         if alive <= 0.0:

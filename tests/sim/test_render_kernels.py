@@ -30,7 +30,8 @@ def _compiled_without_shortcut():
         return njit(fastmath=kernels.FASTMATH, **options)(clone)
 
     # The helpers are inlined or called by name: each copy must see the others' copies.
-    namespace["_composite_row"] = rebuilt(kernels._composite_row, inline="always")
+    namespace["_row_alpha"] = rebuilt(kernels._row_alpha, inline="always")
+    namespace["_blend_row"] = rebuilt(kernels._blend_row, inline="always")
     namespace["_composite_tile"] = rebuilt(kernels._composite_tile)
     return rebuilt(kernels.composite_tiles_serial)
 
