@@ -1,7 +1,7 @@
 """Run benchmarks: `python -m bench` (all) or `python -m bench engine render` (some).
 
 Each `bench/bench_<topic>.py` has `main() -> dict`; its result is written to
-`bench/results/<topic>.json` with a `_meta` block (host, CPU count, Python, date, seconds).
+`bench/results/<topic>.json` with a `_meta` block (host, CPU count, CPU model and SIMD flags, Python, date, seconds).
 A benchmark that raises is reported and makes the exit status 1; the others still run.
 """
 
@@ -19,6 +19,7 @@ import traceback
 from pathlib import Path
 
 import singer  # noqa: F401  (sets the reproducible-math environment before a benchmark imports torch)
+from singer.pipeline.engine import cpu_description
 
 HERE = Path(__file__).resolve().parent
 
@@ -66,6 +67,7 @@ def main(argv: list[str]) -> int:
         result["_meta"] = {
             "host": socket.gethostname(),
             "cpus": os.cpu_count(),
+            "cpu": cpu_description(),
             "python": platform.python_version(),
             "platform": platform.platform(),
             "date": datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds"),

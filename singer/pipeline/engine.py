@@ -58,8 +58,35 @@ def _now() -> str:
 _environment_cache: dict | None = None
 
 
+# Instruction-set extensions that change what a CPU computes or how fast: bf16 training runs
+# only with AVX-512 BF16 or AMX, and the compiled kernels vectorize to the widest of these.
+_CPU_FLAGS = ("avx2", "fma", "avx512f", "avx512_bf16", "amx_bf16", "amx_tile")
+
+
+def cpu_description(cpuinfo: str | None = None) -> dict:
+    """{"model", "flags"}: the CPU's model name and which of `_CPU_FLAGS` it has, from
+    /proc/cpuinfo (Linux); elsewhere the platform's processor string and no flags. Numbers
+    measured on one CPU kind do not carry over to another, so records say which it was."""
+    if cpuinfo is None:
+        try:
+            with open("/proc/cpuinfo", encoding="ascii", errors="replace") as f:
+                cpuinfo = f.read()
+        except OSError:
+            cpuinfo = ""
+    model, flags = "", set()
+    for line in cpuinfo.splitlines():
+        name, _, value = line.partition(":")
+        name = name.strip()
+        if name == "model name" and not model:
+            model = value.strip()
+        elif name == "flags" and not flags:
+            flags = set(value.split())
+    return {"model": model or platform.processor() or platform.machine(),
+            "flags": [flag for flag in _CPU_FLAGS if flag in flags]}
+
+
 def environment() -> dict:
-    """Host, Python and package versions for run records (computed once per process)."""
+    """Host, CPU, Python and package versions for run records (computed once per process)."""
     global _environment_cache
     if _environment_cache is None:
         from importlib import metadata
@@ -72,6 +99,7 @@ def environment() -> dict:
                 continue
         _environment_cache = {
             "host": socket.gethostname(),
+            "cpu": cpu_description(),
             "platform": platform.platform(),
             "python": sys.version.split()[0],
             "packages": packages,
@@ -883,6 +911,7 @@ class Runner:
                 "ended": _now(),
                 "wall_s": round(wall, 4),
                 "host": env["host"],
+                "cpu": env["cpu"],
                 "platform": env["platform"],
                 "python": env["python"],
                 "packages": env["packages"],

@@ -33,6 +33,7 @@ def lineage_tree(store: Store, record: dict, seen: set[str] | None = None) -> di
         "ended": record.get("ended"),
         "wall_s": record.get("wall_s"),
         "host": record.get("host"),
+        "cpu": record.get("cpu"),
         "summary": record.get("summary"),
         "inputs": [],
     }

@@ -273,7 +273,7 @@ def run_study(project_dir, name: str, overrides: list[str] | None = None, *, ech
     record = {**material, "key": key, "status": "failed" if error_info else "ok", "outputs": outputs,
               "inputs": {f"{m}/{d}": v for m, deps in member_inputs.items() for d, v in deps.items()},
               "seed": None, "started": started, "ended": _now(), "wall_s": round(wall, 4), "host": env["host"],
-              "platform": env["platform"], "python": env["python"], "packages": env["packages"], "summary": summary}
+              "cpu": env["cpu"], "platform": env["platform"], "python": env["python"], "packages": env["packages"], "summary": summary}
     if error_info:
         record["error"] = error_info
     store.write_record(key, record)
