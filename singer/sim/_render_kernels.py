@@ -339,7 +339,7 @@ def _row_alpha(alphas, r, dx0, half_a, row_b, row_power, opacity):
     blend's alpha >= 1/255 test then skips, as it skips pixels the splat does not reach).
 
     Branch-free over a fixed 16 pixels with constant offsets, so LLVM vectorizes it (two
-    8-lane float32 vectors on AVX2, one on AVX-512; narrower spans with a runtime start
+    8-lane float32 vectors; narrower spans with a runtime start
     measured slower, as LLVM then unrolls or guards them instead).
     """
     for i in range(TILE):
@@ -402,7 +402,7 @@ def _composite_tile(t, acc, row_alive, used, records, tile_offsets, tile_ids, ti
     alive = np.float32((x_end - x_begin) * (y_end - y_begin))
     # One splat's alphas on the rows it reaches, and those rows: every alpha (the long,
     # dependent exp chain) is computed before any blend, so the rows' chains overlap in the
-    # core instead of each waiting behind the previous row's blend (11 % faster on Zen 2).
+    # core instead of each waiting behind the previous row's blend (9-12 % faster on a Zen 2 core).
     alphas = np.empty((TILE, TILE), np.float32)
     rows = np.empty(TILE, np.int64)
     for k in range(tile_offsets[t], tile_offsets[t + 1]):
@@ -473,7 +473,7 @@ def _composite_tile(t, acc, row_alive, used, records, tile_offsets, tile_ids, ti
             # Two call sites, each with a constant `labelled`, so neither inlined loop tests
             # it. One loop testing `label_row >= 0` is not always unswitched: on AVX2, LLVM
             # if-converts it into masked loads and stores (vmaskmovps) that run, and cost, on
-            # every blend (27 % of compositing without labels, on an AMD Zen 2 core).
+            # every blend (23-27 % of compositing without labels, on an AMD Zen 2 core).
             if label_row >= 0:
                 finished = _blend_row(acc, ly, alphas, r, True, label_row, red, green, blue, z)
             else:

@@ -1,5 +1,7 @@
-"""The compositor's shortcut for splats inside a tile's columns (no per-row span test) gives
-the bits of the kernel that tests every row, on the room and on random scenes."""
+"""The compositor gives the bits of two references, on the room and on random scenes: the kernel
+without its shortcut for splats inside a tile's columns (the per-row span test on every row),
+and the one-pass compositor it was before its rows' alphas and blends were split
+(`one_pass_compositor`)."""
 
 from __future__ import annotations
 
@@ -16,6 +18,7 @@ from singer.sim.camera import Camera
 from singer.sim.render import SplatRenderer
 from singer.sim.room import build_room
 from tests.sim.test_render import make_scene
+from tests.sim.one_pass_compositor import one_pass_composite
 from tests.sim.test_render_cull_batch import ROOM_POSES, posed, project_every_gaussian
 
 
@@ -41,8 +44,14 @@ def every_row():
     return _compiled_without_shortcut()
 
 
-def _composite_both(renderer: SplatRenderer, state: np.ndarray, every_row, labels: bool):
-    """(with the shortcut, testing every row): rgb, depth, alpha, label weights of one frame,
+@pytest.fixture(scope="module", params=["every_row", "one_pass"])
+def reference(request):
+    """Each reference the kernel must match bit for bit."""
+    return request.getfixturevalue("every_row") if request.param == "every_row" else one_pass_composite
+
+
+def _composite_both(renderer: SplatRenderer, state: np.ndarray, reference, labels: bool):
+    """(the kernel, the reference): rgb, depth, alpha, label weights of one frame,
     from the same projected and binned splats."""
     k = kernels
     cam = renderer.camera
@@ -56,7 +65,7 @@ def _composite_both(renderer: SplatRenderer, state: np.ndarray, every_row, label
                     np.zeros(num_tiles, np.int64), tile_ids)
     n_labels = len(renderer.scene.label_names) if labels else 0
     outputs = []
-    for composite in (k.composite_tiles_serial, every_row):
+    for composite in (k.composite_tiles_serial, reference):
         out = (np.zeros((cam.height, cam.width, 3), np.float32), np.zeros((cam.height, cam.width), np.float32),
                np.zeros((cam.height, cam.width), np.float32),
                np.zeros((cam.height, cam.width, n_labels), np.float32))
@@ -74,7 +83,7 @@ def _assert_same_bits(pair, what):
 
 
 @pytest.mark.parametrize("size", [(64, 36), (160, 90)])
-def test_shortcut_keeps_the_bits_on_the_room(every_row, size):
+def test_kernel_keeps_the_references_bits_on_the_room(reference, size):
     renderer = SplatRenderer(build_room(0), Camera.scaled(*size), threads=1)
     rng = np.random.default_rng(7)
     states = list(ROOM_POSES.values())
@@ -82,18 +91,18 @@ def test_shortcut_keeps_the_bits_on_the_room(every_row, size):
         states.append(posed(rng.uniform([1.0, 1.0, 0.6], [7.0, 5.0, 2.2]), rng.uniform(-math.pi, math.pi),
                             pitch=rng.uniform(-0.3, 0.3), roll=rng.uniform(-0.3, 0.3)))
     for i, state in enumerate(states):
-        _assert_same_bits(_composite_both(renderer, state, every_row, labels=i % 2 == 0), f"room pose {i}")
+        _assert_same_bits(_composite_both(renderer, state, reference, labels=i % 2 == 0), f"room pose {i}")
 
 
 @pytest.mark.parametrize("seed", [0, 1, 2])
-def test_shortcut_keeps_the_bits_on_random_scenes(every_row, seed):
+def test_kernel_keeps_the_references_bits_on_random_scenes(reference, seed):
     # Random scenes put splats of every size and tilt at every offset to the tile grid.
     scene = make_scene(seed, 3000, sh_degree=seed % 3)
     renderer = SplatRenderer(scene, Camera.scaled(64, 36), threads=1)
     rng = np.random.default_rng(seed)
     for i in range(6):
         yaw, pitch = rng.uniform(-0.4, 0.4, size=2)
-        _assert_same_bits(_composite_both(renderer, posed([0.0, 0.0, 0.0], yaw, pitch=pitch), every_row,
+        _assert_same_bits(_composite_both(renderer, posed([0.0, 0.0, 0.0], yaw, pitch=pitch), reference,
                                           labels=i % 2 == 1), f"seed {seed} view {i}")
 
 
@@ -139,14 +148,14 @@ def _margin_splats(seed: int, count: int = 48) -> tuple[np.ndarray, int]:
 
 
 @pytest.mark.parametrize("seed", [0, 1])
-def test_rows_the_span_test_drops_change_nothing(every_row, seed):
+def test_rows_the_span_test_drops_change_nothing(reference, seed):
     k = kernels
     records, dropped = _margin_splats(seed)
     assert dropped >= len(records) // 2  # the rows the shortcut blends and the test would drop
     order = np.random.default_rng(seed).permutation(len(records)).astype(np.int32)
     tile_offsets = np.array([0, len(records)], np.int64)
     results = []
-    for composite in (k.composite_tiles_serial, every_row):
+    for composite in (k.composite_tiles_serial, reference):
         out = (np.zeros((16, 16, 3), np.float32), np.zeros((16, 16), np.float32), np.zeros((16, 16), np.float32),
                np.zeros((16, 16, 2), np.float32))
         composite(records, tile_offsets, order, np.zeros(1, np.int64), 1, np.array([0.2, 0.3, 0.4], np.float32),
