@@ -19,7 +19,7 @@ import traceback
 from pathlib import Path
 
 import singer  # noqa: F401  (sets the reproducible-math environment before a benchmark imports torch)
-from singer.pipeline.engine import cpu_description
+from singer.pipeline.host import cpu_description
 
 HERE = Path(__file__).resolve().parent
 
@@ -51,6 +51,7 @@ def main(argv: list[str]) -> int:
     results_dir = HERE / "results"
     results_dir.mkdir(exist_ok=True)
     failed = 0
+    cpu = cpu_description()
     for topic in wanted:
         print(f"== {topic}", flush=True)
         start = time.perf_counter()
@@ -67,7 +68,7 @@ def main(argv: list[str]) -> int:
         result["_meta"] = {
             "host": socket.gethostname(),
             "cpus": os.cpu_count(),
-            "cpu": cpu_description(),
+            "cpu": cpu,
             "python": platform.python_version(),
             "platform": platform.platform(),
             "date": datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds"),

@@ -39,6 +39,7 @@ from typing import Any, Callable
 from singer.pipeline.closure import Closure, ImportCache, Resolver, distribution_versions, loaded_project_modules, trace
 from singer.pipeline.config import ConfigView, compose_config, declared_tree, get_path, hydra_value, restrict
 from singer.pipeline.errors import PipelineError, is_bad_input
+from singer.pipeline.host import cpu_description
 from singer.pipeline.schema import load_schema, validate_config
 from singer.pipeline.spec import PipelineSpec, Stage, load_spec, split_dep
 from singer.store import Store, sha256_json
@@ -56,33 +57,6 @@ def _now() -> str:
 
 
 _environment_cache: dict | None = None
-
-
-# Instruction-set extensions that change what a CPU computes or how fast: bf16 training runs
-# only with AVX-512 BF16 or AMX, and the compiled kernels vectorize to the widest of these.
-_CPU_FLAGS = ("avx2", "fma", "avx512f", "avx512_bf16", "amx_bf16", "amx_tile")
-
-
-def cpu_description(cpuinfo: str | None = None) -> dict:
-    """{"model", "flags"}: the CPU's model name and which of `_CPU_FLAGS` it has, from
-    /proc/cpuinfo (Linux); elsewhere the platform's processor string and no flags. Numbers
-    measured on one CPU kind do not carry over to another, so records say which it was."""
-    if cpuinfo is None:
-        try:
-            with open("/proc/cpuinfo", encoding="ascii", errors="replace") as f:
-                cpuinfo = f.read()
-        except OSError:
-            cpuinfo = ""
-    model, flags = "", set()
-    for line in cpuinfo.splitlines():
-        name, _, value = line.partition(":")
-        name = name.strip()
-        if name == "model name" and not model:
-            model = value.strip()
-        elif name == "flags" and not flags:
-            flags = set(value.split())
-    return {"model": model or platform.processor() or platform.machine(),
-            "flags": [flag for flag in _CPU_FLAGS if flag in flags]}
 
 
 def environment() -> dict:

@@ -228,16 +228,6 @@ def test_ctx_summary_and_environment_are_recorded(toy):
     assert set(record["cpu"]) == {"model", "flags"} and record["cpu"]["model"]
 
 
-def test_cpu_description_reads_model_and_simd_flags():
-    from singer.pipeline.engine import cpu_description
-
-    cpuinfo = ("processor\t: 0\nmodel name\t: AMD EPYC\nflags\t\t: fpu sse avx2 fma avx512f avx512_bf16\n\n"
-               "processor\t: 1\nmodel name\t: AMD EPYC\nflags\t\t: fpu sse avx2 fma avx512f avx512_bf16\n")
-    assert cpu_description(cpuinfo) == {"model": "AMD EPYC", "flags": ["avx2", "fma", "avx512f", "avx512_bf16"]}
-    plain = cpu_description("processor\t: 0\nflags\t\t: fpu sse sse2\n")
-    assert plain["flags"] == [] and plain["model"]  # no model line: the platform's name instead
-
-
 def test_profile_override_changes_params(toy):
     project = Project(toy, ["profile=tiny"])
     assert project.params(project.spec.stages["make_numbers"])["numbers"]["count"] == 5
