@@ -352,10 +352,11 @@ def _row_alpha(alphas, r, dx0, half_a, row_b, row_power, opacity):
 
 @njit(cache=True, fastmath=FASTMATH, inline="always")
 def _blend_row(acc, ly, alphas, r, labelled, label_row, cr, cg, cb, z):
-    """Blend one splat (its alphas[r]) into the 16 pixels of tile row `ly`; returns how many
-    pixels finished. `labelled` is a constant at each call site, so each inlined copy is
-    compiled without the test (see `_composite_tile`)."""
-    finished = np.float32(0.0)
+    """Blend one splat (its alphas[r]) into the 16 pixels of tile row `ly`; returns whether a
+    pixel finished (rare: the caller then recounts the row, instead of every blend summing a
+    count across its lanes). `labelled` is a constant at each call site, so each inlined copy
+    is compiled without the test (see `_composite_tile`)."""
+    stopped = False
     for i in range(TILE):
         a = alphas[r, i]
         trans = acc[ly, ACC_TRANS, i]  # negative once the pixel is done (see ACC_TRANS)
@@ -371,8 +372,17 @@ def _blend_row(acc, ly, alphas, r, labelled, label_row, cr, cg, cb, z):
         acc[ly, ACC_DEPTH, i] += w * z
         if labelled:
             acc[ly, label_row, i] += w
-        finished += np.float32(1.0) if stop else np.float32(0.0)
-    return finished
+        stopped = stopped | stop
+    return stopped
+
+
+@njit(cache=True, fastmath=FASTMATH, inline="always")
+def _done_pixels(acc, ly):
+    """Bit i set where pixel i of tile row `ly` is done (its transmittance negated)."""
+    bits = 0
+    for i in range(TILE):
+        bits |= (1 << i) if acc[ly, ACC_TRANS, i] < np.float32(0.0) else 0
+    return bits
 
 
 @njit(cache=True, fastmath=FASTMATH)
@@ -405,6 +415,11 @@ def _composite_tile(t, acc, row_alive, used, records, tile_offsets, tile_ids, ti
     # core instead of each waiting behind the previous row's blend (9-12 % faster on a Zen 2 core).
     alphas = np.empty((TILE, TILE), np.float32)
     rows = np.empty(TILE, np.int64)
+    # Each row's done pixels as bits: a row whose pixels within a splat's reach are all done is
+    # skipped (a done pixel keeps its bits whatever is blended into it).
+    done = np.empty(TILE, np.int64)
+    for ly in range(TILE):
+        done[ly] = _done_pixels(acc, ly)
     for k in range(tile_offsets[t], tile_offsets[t + 1]):
         g = tile_ids[k]
         px = records[g, R_PX]
@@ -443,6 +458,9 @@ def _composite_tile(t, acc, row_alive, used, records, tile_offsets, tile_ids, ti
         if span_test:
             reach = records[g, R_POWER_MIN] - np.float32(1e-3)
             inv_2a = np.float32(0.5) / half_a
+        # The columns the splat can reach in any row (ex bounds its alpha >= 1/255 ellipse).
+        lane_lo = max(0, int(math.floor(px - ex - np.float32(x_begin))))
+        lane_hi = min(TILE - 1, int(math.ceil(px + ex - np.float32(x_begin))))
         n_rows = 0
         for y in range(gy0, gy1):
             ly = y - y_begin
@@ -461,6 +479,13 @@ def _composite_tile(t, acc, row_alive, used, records, tile_offsets, tile_ids, ti
                 right = (-root - row_b) * inv_2a - dx0 + np.float32(0.01)
                 if left > TILE - 1 or right < 0.0:
                     continue
+                lo = max(lane_lo, int(math.floor(left)))
+                hi = min(lane_hi, int(math.ceil(right)))
+            else:
+                lo = lane_lo
+                hi = lane_hi
+            if lo <= hi and ((1 << (hi + 1)) - (1 << lo)) & ~done[ly] == 0:
+                continue
             _row_alpha(alphas, n_rows, dx0, half_a, row_b, row_power, opacity)
             rows[n_rows] = ly
             n_rows += 1
@@ -475,11 +500,16 @@ def _composite_tile(t, acc, row_alive, used, records, tile_offsets, tile_ids, ti
             # if-converts it into masked loads and stores (vmaskmovps) that run, and cost, on
             # every blend (23-27 % of compositing without labels, on an AMD Zen 2 core).
             if label_row >= 0:
-                finished = _blend_row(acc, ly, alphas, r, True, label_row, red, green, blue, z)
+                stopped = _blend_row(acc, ly, alphas, r, True, label_row, red, green, blue, z)
             else:
-                finished = _blend_row(acc, ly, alphas, r, False, 0, red, green, blue, z)
-            row_alive[ly] -= finished
-            alive -= finished
+                stopped = _blend_row(acc, ly, alphas, r, False, 0, red, green, blue, z)
+            if stopped:
+                done[ly] = _done_pixels(acc, ly)
+                open_pixels = np.float32(0.0)
+                for i in range(TILE):
+                    open_pixels += np.float32(1.0) if acc[ly, ACC_TRANS, i] > np.float32(0.0) else np.float32(0.0)
+                alive -= row_alive[ly] - open_pixels
+                row_alive[ly] = open_pixels
         if alive <= 0.0:
             break
     for y in range(y_begin, y_end):
