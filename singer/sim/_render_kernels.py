@@ -416,7 +416,9 @@ def _composite_tile(t, acc, row_alive, used, records, tile_offsets, tile_ids, ti
     alphas = np.empty((TILE, TILE), np.float32)
     rows = np.empty(TILE, np.int64)
     # Each row's done pixels as bits: a row whose pixels within a splat's reach are all done is
-    # skipped (a done pixel keeps its bits whatever is blended into it).
+    # skipped (a done pixel keeps its bits whatever finite colour is blended into it: its
+    # weight is 0). The reach here is a superset, by up to a column each side, of the columns
+    # the splat's alpha >= 1/255 ellipse (or the row's span test) admits.
     done = np.empty(TILE, np.int64)
     for ly in range(TILE):
         done[ly] = _done_pixels(acc, ly)

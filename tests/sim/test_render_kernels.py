@@ -164,3 +164,43 @@ def test_rows_the_span_test_drops_change_nothing(reference, seed):
         results.append(out)
     assert results[0][2].max() > 0.0  # the splats were drawn
     _assert_same_bits(results, f"margin splats, seed {seed}")
+
+
+def _round_splats(centres, sigma: float, opacity: float, depth0: float) -> np.ndarray:
+    """Records of isotropic splats (std `sigma` px) at `centres` inside one 16x16 tile, in depth order."""
+    k = kernels
+    records = np.zeros((len(centres), k.RECORD_WIDTH), np.float32)
+    power_min = np.float32(math.log(1.0 / (255.0 * opacity)))
+    extent = math.sqrt(-2.0 * float(power_min) * sigma * sigma) * 1.0001 + 1e-3
+    for i, (px, py) in enumerate(centres):
+        records[i, [k.R_PX, k.R_PY, k.R_CA, k.R_CB, k.R_CC, k.R_OPACITY]] = px, py, 1 / sigma**2, 0.0, 1 / sigma**2, opacity
+        records[i, [k.R_R, k.R_G, k.R_B]] = 0.2 + 0.03 * (i % 20), 0.5, 0.9 - 0.02 * (i % 30)
+        records[i, [k.R_DEPTH, k.R_LABEL, k.R_EX, k.R_EY, k.R_POWER_MIN]] = depth0 + 0.01 * i, i % 2, extent, extent, power_min
+    return records
+
+
+def test_splats_reaching_only_finished_pixels_change_nothing(reference):
+    # Twenty near-opaque layers finish the left of the tile (its right stays open, so the tile
+    # goes on); small splats behind them reach only finished pixels, rows the kernel skips.
+    k = kernels
+    walls = _round_splats([(3.5, 7.5)] * 20, sigma=6.0, opacity=0.99, depth0=1.0)
+    rng = np.random.default_rng(3)
+    small = _round_splats(list(zip(rng.uniform(2.0, 5.0, 24), rng.uniform(1.0, 14.0, 24))), sigma=0.5,
+                          opacity=0.9, depth0=3.0)
+    results = []
+    for records, composite in ((walls, k.composite_tiles_serial), (np.concatenate([walls, small]), k.composite_tiles_serial),
+                               (np.concatenate([walls, small]), reference)):
+        out = (np.zeros((16, 16, 3), np.float32), np.zeros((16, 16), np.float32), np.zeros((16, 16), np.float32),
+               np.zeros((16, 16, 2), np.float32))
+        composite(records, np.array([0, len(records)], np.int64), np.arange(len(records), dtype=np.int32),
+                  np.zeros(1, np.int64), 1, np.array([0.2, 0.3, 0.4], np.float32), *out,
+                  np.zeros((1, k.TILE, k.ACC_LABELS + 2, k.TILE), np.float32), np.zeros((1, k.TILE), np.float32),
+                  np.zeros((1, 2), np.bool_))
+        results.append(out)
+    covered = results[0][2]
+    # A pixel finishes with its transmittance under 1e-2 (the blend that would take it under
+    # 1e-4 is not applied), so coverage tells done from open only roughly; that the small
+    # splats, at opacity 0.9, change no bit at all shows that every pixel they reach was done.
+    assert (covered[:, :6] > 0.99).all() and (covered[:, 15] < 0.99).all()
+    _assert_same_bits(results[:2], "the small splats changed a finished pixel")
+    _assert_same_bits(results[1:], "kernel against the reference")
