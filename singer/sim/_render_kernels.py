@@ -339,8 +339,8 @@ def _row_alpha(alphas, r, dx0, half_a, row_b, row_power, opacity):
     blend's alpha >= 1/255 test then skips, as it skips pixels the splat does not reach).
 
     Branch-free over a fixed 16 pixels with constant offsets, so LLVM vectorizes it (two
-    8-lane float32 vectors; narrower spans with a runtime start
-    measured slower, as LLVM then unrolls or guards them instead).
+    8-lane float32 vectors; narrower spans with a runtime start measured slower, as LLVM
+    then unrolls or guards them instead).
     """
     for i in range(TILE):
         dx = dx0 + np.float32(i)
