@@ -674,12 +674,30 @@ class Runner:
         in a child `singer run STAGE` process, up to `jobs` at a time, so independent stages
         (the two BC variants, the two DAgger variants) overlap. Each child computes the same
         key, takes the same lock and writes the same record as an in-process run, so results
-        and the cache are the same as with jobs = 1; only the wall time changes."""
+        and the cache are the same as with jobs = 1; only the wall time changes.
+
+        With the local executor at its default worker count, the children share the cores
+        instead of each starting a pool as wide as the machine: the engine keeps each child's
+        share in a file (`core_shares`, rewritten whenever a child starts or ends) and the
+        child's `ctx.map` follows it (`SharedCoresExecutor`). Two stages at once on 2 cores
+        then run one core each, and a stage left alone gets both."""
         import subprocess
+        import tempfile
+
+        from singer.pipeline.executor import CORE_SHARE_ENV, core_shares, write_core_share
 
         spec = self.project.spec
         pending = list(order)
-        running: dict[str, tuple] = {}  # name -> (process, key, t0)
+        running: dict[str, tuple] = {}  # name -> (process, key, t0), in start order
+        cores = self._shared_cores()
+        share_dir = Path(tempfile.mkdtemp(prefix="singer-cores-")) if cores else None
+
+        def rebalance(starting: str | None = None) -> None:
+            if share_dir is not None:
+                names = list(running) + ([starting] if starting else [])
+                for stage_name, share in core_shares(cores, names).items():
+                    write_core_share(share_dir / stage_name, share)
+
         try:
             while pending or running:
                 progressed = False
@@ -712,8 +730,12 @@ class Runner:
                                *overrides, "++engine.jobs=1", "--json"] + (["--force", name] if name in forced else [])
                     from singer.pipeline.executor import _set_pdeathsig
 
+                    env = None
+                    if share_dir is not None:
+                        rebalance(starting=name)  # its share is written before it can read it
+                        env = {**os.environ, CORE_SHARE_ENV: str(share_dir / name)}
                     # The child dies with this run (SIGKILL on Linux), as pool workers do.
-                    running[name] = (subprocess.Popen(command, stdout=subprocess.PIPE, text=True,
+                    running[name] = (subprocess.Popen(command, stdout=subprocess.PIPE, text=True, env=env,
                                                       preexec_fn=_set_pdeathsig if sys.platform == "linux" else None),
                                      key, t0)
                     pending.remove(name)
@@ -724,6 +746,7 @@ class Runner:
                     out = proc.stdout.read()
                     proc.stdout.close()
                     del running[name]
+                    rebalance()
                     results[name] = self._child_result(spec.stages[name], key, t0, proc.returncode, out)
                     self._report(spec.stages[name], results[name])
                     progressed = True
@@ -735,7 +758,20 @@ class Runner:
             for proc, _, _ in running.values():
                 proc.wait()
             raise
+        finally:
+            if share_dir is not None:
+                shutil.rmtree(share_dir, ignore_errors=True)
         return [results[n] for n in order]
+
+    def _shared_cores(self) -> int | None:
+        """The cores concurrent children share, or None where the user fixed the worker count
+        or the executor is not local (a Ray cluster schedules its own CPUs)."""
+        cfg = self.project.executor_config
+        if cfg.get("kind", "local") != "local" or cfg.get("workers") is not None:
+            return None
+        from singer.pipeline.host import available_cores
+
+        return available_cores()
 
     def _child_result(self, stage: Stage, key: str, t0: float, returncode: int, stdout: str) -> StageResult:
         wall = time.perf_counter() - t0

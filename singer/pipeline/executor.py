@@ -5,6 +5,11 @@
   and OpenMP state is not fork-safe), created on the first `map` of a stage run, reused by
   that stage's later `map` calls, shut down when the stage ends. Workers get the parent's
   `sys.path`, so `stages.*` functions unpickle.
+* local, workers null, in a stage the engine runs beside others (`engine.jobs` > 1): the
+  stage's share of the cores, in a file the engine keeps up to date as stages start and end
+  (`CORE_SHARE_ENV`): inline while the share is one core, a pool of that many workers
+  while it is more (`SharedCoresExecutor`). A stage left alone takes the freed cores
+  from its next item on.
 * ray: `ray.init(address=...)` for an existing cluster (the project directory is shipped as
   the job's working_dir), or a local Ray with `num_cpus=workers`; one task per item.
 
@@ -187,6 +192,96 @@ class ProcessExecutor(Executor):
             self._pool = None
 
 
+# The engine names, in this variable, the file that holds a child stage's share of the cores.
+CORE_SHARE_ENV = "SINGER_CORE_SHARE"
+
+
+def core_shares(cores: int, stages: list[str]) -> dict[str, int]:
+    """`cores` split among the stages that run at once, given in the order they started: an
+    even split, the remainder to the earliest, and at least one core each."""
+    base, extra = divmod(int(cores), max(1, len(stages)))
+    return {name: max(1, base + (1 if i < extra else 0)) for i, name in enumerate(stages)}
+
+
+def write_core_share(path: str | os.PathLike, share: int) -> None:
+    """Atomically (a reader never sees a half-written number)."""
+    path = Path(path)
+    tmp = path.with_name(path.name + ".tmp")
+    tmp.write_text(f"{int(share)}\n")
+    os.replace(tmp, path)
+
+
+def read_core_share(path: str | os.PathLike) -> int | None:
+    """The share in the engine's file; None while it cannot be read (not written yet, gone)."""
+    try:
+        return int(Path(path).read_text().strip())
+    except (OSError, ValueError):
+        return None
+
+
+class SharedCoresExecutor(ProcessExecutor):
+    """A local pool for a stage that shares the machine with other stages. The engine splits
+    the cores among the stages it runs at once and writes each stage's share to a file.
+    With a share of 1, `map` runs its items here, one after another (the inline executor:
+    no pool, no second process competing for the core); with a larger share it keeps that
+    many items running in pool workers. The share is read again whenever an item ends, and
+    every second while items run, so a stage whose companion ends takes the freed core from
+    its next item on. Only the schedule changes: items never depend on where they run.
+    """
+
+    def __init__(self, workers: int, project: Path, share_file: str | os.PathLike):
+        super().__init__(workers, project)
+        self.share_file = Path(share_file)
+
+    def share(self) -> int:
+        value = read_core_share(self.share_file)
+        return self.workers if value is None else max(1, min(self.workers, value))
+
+    def map(self, fn, items, desc=None, log=None):
+        from collections import deque
+        from concurrent.futures import FIRST_COMPLETED, wait
+
+        if not items:
+            return []
+        results: list = [None] * len(items)
+        pending = deque(range(len(items)))
+        running: dict = {}  # future -> item index
+
+        def completions():
+            while pending or running:
+                for future in [f for f in running if f.done()]:
+                    index = running.pop(future)
+                    try:
+                        results[index], loaded = future.result()
+                        self.loaded_modules.update(loaded)
+                    except Exception as error:
+                        raise _note(error, index, items[index])
+                    yield
+                cores = self.share() if pending else 0
+                if cores == 1 and not running:
+                    index = pending.popleft()
+                    try:
+                        results[index] = fn(items[index])
+                    except Exception as error:
+                        raise _note(error, index, items[index])
+                    yield
+                    continue
+                while pending and cores > 1 and len(running) < cores:
+                    index = pending.popleft()
+                    running[self._ensure_pool().submit(_traced_call, fn, items[index])] = index
+                if running:
+                    wait(list(running), timeout=1.0, return_when=FIRST_COMPLETED)
+
+        try:
+            for _ in progress(completions(), total=len(items), desc=desc, log=log):
+                pass
+        except BaseException:
+            for future in running:
+                future.cancel()
+            raise
+        return results
+
+
 _ray_started_here = False
 
 
@@ -304,6 +399,9 @@ def make_executor(executor_cfg: dict | None, project: Path) -> Executor:
     if not isinstance(workers, int) or isinstance(workers, bool) or workers < 1:
         raise PipelineError(f"config: executor.workers must be a positive integer or null, got {workers!r}")
     if kind == "local":
+        share_file = os.environ.get(CORE_SHARE_ENV)
+        if share_file and cfg.get("workers") is None and workers > 1:
+            return SharedCoresExecutor(workers, project, share_file)
         return InlineExecutor(1, project) if workers == 1 else ProcessExecutor(workers, project)
     if kind == "ray":
         return RayExecutor(workers, project, cfg.get("address"))

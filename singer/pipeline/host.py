@@ -4,6 +4,7 @@ kernels vectorize for what the CPU has), so every record names the CPU it came f
 
 from __future__ import annotations
 
+import os
 import platform
 
 # x86 extensions that change what this project computes or how fast.
@@ -34,3 +35,12 @@ def cpu_description(cpuinfo: str | None = None) -> dict:
             known = _X86_FLAGS if name == "flags" else _ARM_FEATURES
     return {"model": model or platform.machine() or "unknown",
             "flags": None if listed is None else [flag for flag in known if flag in listed]}
+
+
+def available_cores() -> int:
+    """The CPUs this process may run on (its affinity mask where the OS has one, which a
+    container or `taskset` narrows), else the machine's count."""
+    try:
+        return max(1, len(os.sched_getaffinity(0)))
+    except (AttributeError, OSError):
+        return max(1, os.cpu_count() or 1)
