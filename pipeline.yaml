@@ -82,17 +82,9 @@ stages:
            expert.trajectories, perception_train.weights, perception_train.config, perception_train.embeddings]
     outs: {offline: offline.parquet, hard: hard_branches.json}
 
-  iql:
-    foreach:  # each variant keys on its own step budget only: a change to one leaves the other cached
-      full: {set: {iql.mode: full}, params: [iql.steps_full]}
-      head: {set: {iql.mode: head}, params: [iql.steps_head]}
-    run: stages.iql:run
-    params: [iql.mode, iql.expectile, iql.temperature, iql.gamma, iql.tau, iql.batch_size, iql.lr, torch_threads]
-    deps: [failures.offline, dagger@centroid.weights, dagger@centroid.config]
-    outs: {weights: policy.safetensors, config: policy.json, losses: losses.parquet}
-
-  evaluate:
-    run: stages.evaluate:run
+  # Listed before iql, so that with engine.jobs = 2 it starts beside iql@full (the order breaks ties).
+  eval_flights:  # every policy but IQL's, the verification regimes, the oracle re-flight
+    run: stages.evaluate:fly_policies
     params: [evaluate, sim, rollout, camera, perception, expert.mpc, augment, expert.altitude_band_m,
              expert.clearance_m, verify.threshold, verify.consecutive, verify.search_per_object,
              verify.distractor_per_object, verify.absent_per_query]
@@ -103,8 +95,34 @@ stages:
     # the hard regimes need failures.hard, the verification regimes dagger@verify.
     optional_deps: [failures.hard, bc@plain.weights, bc@plain.config, bc@centroid.weights, bc@centroid.config,
                     dagger@plain.weights, dagger@plain.config, dagger@centroid.weights, dagger@centroid.config,
-                    iql@full.weights, iql@full.config, iql@head.weights, iql@head.config,
                     dagger@verify.weights, dagger@verify.config]
+    outs: {episodes: episodes.parquet, mcap: eval.mcap}
+
+  iql:
+    foreach:  # each variant keys on its own step budget only: a change to one leaves the other cached
+      full: {set: {iql.mode: full}, params: [iql.steps_full]}
+      head: {set: {iql.mode: head}, params: [iql.steps_head]}
+    run: stages.iql:run
+    params: [iql.mode, iql.expectile, iql.temperature, iql.gamma, iql.tau, iql.batch_size, iql.lr, torch_threads]
+    deps: [failures.offline, dagger@centroid.weights, dagger@centroid.config]
+    outs: {weights: policy.safetensors, config: policy.json, losses: losses.parquet}
+
+  eval_iql:  # each IQL policy's flights: an IQL ablation recomputes only the flights of what it changed
+    foreach: [full, head]
+    run: stages.evaluate:fly_iql
+    params: [evaluate.queries, evaluate.unseen_per_object, evaluate.hard_heldout_per_branch, sim, rollout, camera,
+             perception, expert.mpc, augment]
+    files: [perception.clipseg.path]
+    deps: [iql@${variant}.weights, iql@${variant}.config, scene.ply, scene.meta, scene.field, expert.trajectories,
+           expert.launches, perception_train.weights, perception_train.config, perception_train.embeddings]
+    optional_deps: [failures.hard]
+    outs: {episodes: episodes.parquet}
+
+  evaluate:  # one episodes table (and the MCAP log) from the two
+    run: stages.evaluate:run
+    params: [perception.eval_backend]
+    deps: [eval_flights.episodes, eval_flights.mcap]
+    optional_deps: [eval_iql@full.episodes, eval_iql@head.episodes]
     outs: {episodes: episodes.parquet, mcap: eval.mcap}
 
   report:

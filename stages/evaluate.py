@@ -25,7 +25,7 @@ import numpy as np
 from dataclasses import replace
 
 from singer.learn.jobs import job_for, references_by_branch
-from stages.common import derive_seed, load_field, load_scene, rng_for, world_paths, write_table
+from stages.common import ROW_GROUP, derive_seed, load_field, load_scene, rng_for, world_paths, write_table
 from stages.flights import fly_many, job_base
 
 TABLE1 = ["bc@plain", "dagger@plain", "bc@centroid", "dagger@centroid"]
@@ -131,85 +131,67 @@ def expert_path_lengths(field, starts_by_target: dict, goals: dict, seed: int, b
     return out
 
 
-def run(ctx):
-    from singer.io.foxglove import FlightLog
+def _evaluation(ctx) -> dict:
+    """What every evaluation stage shares: the training and unseen references, the unseen
+    launches (`unseen_per_object` per object), the failure stage's hard branches, the
+    queries (`evaluate.queries`) and the learned backend's name."""
+    import pyarrow.parquet as pq
 
     cfg = ctx.cfg.evaluate
     paths = world_paths(ctx)
     refs = {"train": references_by_branch(ctx.input("expert.trajectories"), "train"),
             "unseen": references_by_branch(ctx.input("expert.trajectories"), "unseen")}
-    import pyarrow.parquet as pq
-
     launches = {int(b) for b in pq.read_table(ctx.input("expert.launches")).column("launch_id").to_pylist()}
     launches &= set(refs["unseen"])
     per_target: dict[int, list[int]] = {}
     for b in sorted(launches):
         per_target.setdefault(refs["unseen"][b][0], []).append(b)
     launches = {b for bs in per_target.values() for b in bs[: int(cfg.unseen_per_object)]}
-    # Each policy the run has is flown (`engine.skip` may leave some out); the hard regimes need
-    # the failure stage's branches.
-    policies = [n for n in TABLE1 + IQL + [VERIFY] if ctx.has_input(f"{n}.weights")]
+    # The hard regimes need the failure stage's branches (`engine.skip` may leave it out).
     hard = json.loads(ctx.input("failures.hard").read_text()) if ctx.has_input("failures.hard") else []
     queries = None
     if cfg.get("queries"):
         # Only these objects; an unknown query is bad input (exit 2), not an empty table.
         scene = load_scene(paths["ply"], paths["meta"])
         queries = {scene.target(str(q)).query for q in cfg.queries}
-    learned = str(ctx.cfg.perception.eval_backend)
+    return {"refs": refs, "launches": launches, "hard": hard, "queries": queries,
+            "learned": str(ctx.cfg.perception.eval_backend)}
 
-    # The verification regimes' starts, and the expert's RRT* path length from each (SPL).
-    scene = load_scene(paths["ply"], paths["meta"])
-    field = load_field(paths["field"])
-    from singer.sim.camera import Camera
 
-    first_branch: dict[int, int] = {}
-    for b, (tid, _, _) in sorted(refs["train"].items()):
-        first_branch.setdefault(tid, b)
-    # The verification regimes compare dagger@verify with dagger@centroid: flown when both are here.
-    entries = verification_starts(ctx, scene, field, Camera.scaled(int(ctx.cfg.camera.width), int(ctx.cfg.camera.height)),
-                                  first_branch, queries) if VERIFY in policies else []
-    goals = {tid: refs["train"][b][2].x[-1, :3] for tid, b in first_branch.items()}
-    findable = [e for e in entries if e["regime"] != "absent"]
-    by_target: dict[int, list] = {}
-    for e in findable:
-        by_target.setdefault(e["target_id"], []).append(e)
-    lengths = expert_path_lengths(field, {t: [e["start"] for e in es] for t, es in by_target.items()}, goals, ctx.seed,
-                                  [float(x) for x in ctx.cfg.expert.altitude_band_m], float(ctx.cfg.expert.clearance_m))
-    for t, es in by_target.items():
-        for k, e in enumerate(es):
-            e["shortest_path_m"] = lengths[(t, k)]
-    for e in entries:
-        e.setdefault("shortest_path_m", float("nan"))
-    v = ctx.cfg.verify
-    arrival_rule = (float(v.threshold), int(v.consecutive))
+EPISODE_COLUMNS = ("policy", "regime", "perception", "query", "episode", "branch_id", "outcome", "success",
+                   "collision", "final_distance_m", "steps", "traj_pos_m", "declared", "declared_at_target",
+                   "ever_at_target", "path_length_m", "shortest_path_m", "first_in_view_s")
 
-    hard_regimes = ("hard", "hard_heldout") if hard else ()
-    plan = [(name, learned, ("seen", "unseen", *hard_regimes) if name == "dagger@centroid" else ("seen", "unseen"))
-            for name in TABLE1 if name in policies]
-    plan += [(name, learned, ("unseen", *hard_regimes)) for name in IQL if name in policies]
-    plan += [(VERIFY, learned, ("seen", "unseen"))] if VERIFY in policies else []
-    rows = {k: [] for k in ("policy", "regime", "perception", "query", "episode", "branch_id", "outcome", "success",
-                            "collision", "final_distance_m", "steps", "traj_pos_m", "declared", "declared_at_target",
-                            "ever_at_target", "path_length_m", "shortest_path_m", "first_in_view_s")}
-    logged = []
-    kept_images = 0  # dagger@centroid flights so far that keep their frames for the MCAP log
 
-    def policy_jobs(name, backend, regimes, verification=()):
-        nonlocal kept_images
+class _Flights:
+    """Rows of the episodes table, flown policy by policy through `fly_many`."""
+
+    def __init__(self, ctx, ev: dict, *, seen_per_object: int = 0, seen_branches=None, mcap_episodes: int = 0,
+                 arrival_rule=None):
+        self.ctx, self.ev = ctx, ev
+        self.seen_per_object, self.seen_branches = seen_per_object, seen_branches
+        self.mcap_episodes, self.arrival_rule = mcap_episodes, arrival_rule
+        self.rows = {k: [] for k in EPISODE_COLUMNS}
+        self.logged = []
+        self.kept_images = 0  # dagger@centroid flights so far that keep their frames for the MCAP log
+
+    def _jobs(self, name, backend, regimes, verification=()):
         from singer.report.verification import path_length
 
+        ctx, ev = self.ctx, self.ev
         base = job_base(ctx, backend, ctx.input(f"{name}.weights"), ctx.input(f"{name}.config"))
-        fields = {"arrival_rule": arrival_rule} if name == VERIFY else {}
-        jobs = episode_jobs(base, refs, int(cfg.seen_per_object), launches, hard, ctx.seed, regimes, queries,
-                            int(cfg.hard_heldout_per_branch), cfg.get("seen_branches"), **fields)
+        fields = {"arrival_rule": self.arrival_rule} if name == VERIFY else {}
+        jobs = episode_jobs(base, ev["refs"], self.seen_per_object, ev["launches"], ev["hard"], ctx.seed, regimes,
+                            ev["queries"], int(ctx.cfg.evaluate.hard_heldout_per_branch), self.seen_branches, **fields)
         jobs = [replace(job, extra={"shortest_path_m": path_length(np.asarray(job.ref_x)[:, :3])}) for job in jobs]
-        jobs += verification_jobs(base, refs["train"], list(verification), ctx.seed, **fields)
-        jobs = [replace(job, keep_images=kept_images + i < int(cfg.mcap_episodes) and name == "dagger@centroid")
+        jobs += verification_jobs(base, ev["refs"]["train"], list(verification), ctx.seed, **fields)
+        jobs = [replace(job, keep_images=self.kept_images + i < self.mcap_episodes and name == "dagger@centroid")
                 for i, job in enumerate(jobs)]
-        kept_images += sum(job.keep_images for job in jobs)
+        self.kept_images += sum(job.keep_images for job in jobs)
         return jobs
 
-    def record(name, backend, jobs, results):
+    def _record(self, name, backend, jobs, results):
+        rows = self.rows
         for i, (job, res) in enumerate(zip(jobs, results)):
             rows["policy"].append(name)
             rows["regime"].append(job.regime)
@@ -230,23 +212,82 @@ def run(ctx):
             rows["shortest_path_m"].append(float(job.extra["shortest_path_m"]))
             rows["first_in_view_s"].append(float(res["first_in_view_s"]))
             if job.keep_images:
-                logged.append((name, backend, job, res))
+                self.logged.append((name, backend, job, res))
 
-    def fly_policies(flights, desc):
+    def fly(self, flights, desc):
         """flights: [(name, backend, regimes, verification entries)]. Every policy's batches
         go to the pool at once (each policy batched on its own, so the same episodes as
         flying them one by one); rows in the order of `flights`."""
-        job_lists = [policy_jobs(*flight) for flight in flights]
+        job_lists = [self._jobs(*flight) for flight in flights]
         for (name, backend, _, _), jobs, results in zip(flights, job_lists, fly_many(
-                ctx, job_lists, desc, int(ctx.cfg.rollout.eval_batch_size))):
-            record(name, backend, jobs, results)
+                self.ctx, job_lists, desc, int(self.ctx.cfg.rollout.eval_batch_size))):
+            self._record(name, backend, jobs, results)
 
+    def write(self, path) -> None:
+        import pyarrow as pa
+
+        out = dict(self.rows)
+        out["final_distance_m"] = pa.array(out["final_distance_m"], pa.float32())
+        out["traj_pos_m"] = pa.array(out["traj_pos_m"], pa.list_(pa.float32()))
+        write_table(path, out)
+
+
+def _present(ctx, names) -> list[str]:
+    """The policies this run has (`engine.skip` may leave some out)."""
+    return [n for n in names if ctx.has_input(f"{n}.weights")]
+
+
+def fly_policies(ctx):
+    """eval_flights: every policy but IQL's (Table 1 and the verify variant) in its regimes,
+    the verification regimes, and the best Table-1 policy again on the oracle heatmaps."""
+    from singer.io.foxglove import FlightLog
+
+    cfg = ctx.cfg.evaluate
+    ev = _evaluation(ctx)
+    learned = ev["learned"]
+    policies = _present(ctx, TABLE1 + [VERIFY])
+    paths = world_paths(ctx)
+
+    # The verification regimes' starts, and the expert's RRT* path length from each (SPL).
+    scene = load_scene(paths["ply"], paths["meta"])
+    field = load_field(paths["field"])
+    from singer.sim.camera import Camera
+
+    refs = ev["refs"]
+    first_branch: dict[int, int] = {}
+    for b, (tid, _, _) in sorted(refs["train"].items()):
+        first_branch.setdefault(tid, b)
+    # The verification regimes compare dagger@verify with dagger@centroid: flown when both are here.
+    entries = verification_starts(ctx, scene, field, Camera.scaled(int(ctx.cfg.camera.width), int(ctx.cfg.camera.height)),
+                                  first_branch, ev["queries"]) if VERIFY in policies else []
+    goals = {tid: refs["train"][b][2].x[-1, :3] for tid, b in first_branch.items()}
+    findable = [e for e in entries if e["regime"] != "absent"]
+    by_target: dict[int, list] = {}
+    for e in findable:
+        by_target.setdefault(e["target_id"], []).append(e)
+    lengths = expert_path_lengths(field, {t: [e["start"] for e in es] for t, es in by_target.items()}, goals, ctx.seed,
+                                  [float(x) for x in ctx.cfg.expert.altitude_band_m], float(ctx.cfg.expert.clearance_m))
+    for t, es in by_target.items():
+        for k, e in enumerate(es):
+            e["shortest_path_m"] = lengths[(t, k)]
+    for e in entries:
+        e.setdefault("shortest_path_m", float("nan"))
+    v = ctx.cfg.verify
+    flights_out = _Flights(ctx, ev, seen_per_object=int(cfg.seen_per_object), seen_branches=cfg.get("seen_branches"),
+                           mcap_episodes=int(cfg.mcap_episodes), arrival_rule=(float(v.threshold), int(v.consecutive)))
+
+    hard_regimes = ("hard", "hard_heldout") if ev["hard"] else ()
+    plan = [(name, learned, ("seen", "unseen", *hard_regimes) if name == "dagger@centroid" else ("seen", "unseen"))
+            for name in TABLE1 if name in policies]
+    plan += [(VERIFY, learned, ("seen", "unseen"))] if VERIFY in policies else []
     flights = [(name, backend, regimes, ()) for name, backend, regimes in plan]
     if entries:
         # The verification regimes, on the same starts.
         flights += [(name, learned, (), entries) for name in ("dagger@centroid", VERIFY) if name in policies]
-    fly_policies(flights, f"evaluate {', '.join(dict.fromkeys(f[0] for f in flights))} ({learned})")
+    if flights:
+        flights_out.fly(flights, f"evaluate {', '.join(dict.fromkeys(f[0] for f in flights))} ({learned})")
     # The best Table-1 policy on seen flights, again with the oracle heatmaps.
+    rows = flights_out.rows
     success = {}
     table1 = [n for n in TABLE1 if n in policies]
     for name in table1:
@@ -255,16 +296,11 @@ def run(ctx):
     best = max(table1, key=lambda n: (success[n], TABLE1.index(n))) if table1 else None
     oracle = str(cfg.oracle_backend)
     if best is not None and oracle != learned:
-        fly_policies([(best, oracle, ("seen", "unseen"), ())], f"evaluate {best} ({oracle})")
+        flights_out.fly([(best, oracle, ("seen", "unseen"), ())], f"evaluate {best} ({oracle})")
 
-    import pyarrow as pa
-
-    out = dict(rows)
-    out["final_distance_m"] = pa.array(out["final_distance_m"], pa.float32())
-    out["traj_pos_m"] = pa.array(out["traj_pos_m"], pa.list_(pa.float32()))
-    write_table(ctx.output("episodes"), out)
+    flights_out.write(ctx.output("episodes"))
     with FlightLog(ctx.output("mcap")) as log:
-        for k, (name, backend, job, res) in enumerate(logged):
+        for k, (name, backend, job, res) in enumerate(flights_out.logged):
             topic = f"/eval/{name}/{job.regime}/{k}"
             for j, t in enumerate(res["times"]):
                 st = res["true_states"][j]
@@ -276,3 +312,48 @@ def run(ctx):
                               confidence=res["centroid"][j][3])
     ctx.summary.update(episodes=len(rows["policy"]), policies=policies, best_policy=best, seen_success=success,
                        verification_starts={r: sum(e["regime"] == r for e in entries) for r in VERIFY_REGIMES})
+
+
+def fly_iql(ctx):
+    """eval_iql@full / eval_iql@head: that IQL policy on the unseen launches and the hard
+    regimes. A stage per policy, so an IQL ablation recomputes only the flights of the
+    policy it changed, and the rest of the evaluation does not wait for IQL's training."""
+    ev = _evaluation(ctx)
+    name = f"iql@{ctx.variant}"
+    hard_regimes = ("hard", "hard_heldout") if ev["hard"] else ()
+    flights_out = _Flights(ctx, ev)
+    flights_out.fly([(name, ev["learned"], ("unseen", *hard_regimes), ())], f"evaluate {name} ({ev['learned']})")
+    flights_out.write(ctx.output("episodes"))
+    ctx.summary.update(episodes=len(flights_out.rows["policy"]), policy=name)
+
+
+def merged_episodes(main, iql: list, learned: str):
+    """One episodes table from eval_flights' (`main`) and the IQL stages' (`iql`, in IQL
+    order), in the order the paper's tables read them: the Table-1 policies in their paper
+    regimes (main's leading rows), then IQL's, then the rest of main (the verify variant,
+    the verification regimes, the oracle re-flight)."""
+    import pyarrow as pa
+
+    policy, regime, perception = (main.column(c).to_pylist() for c in ("policy", "regime", "perception"))
+    head = 0
+    while (head < main.num_rows and policy[head] in TABLE1 and regime[head] not in VERIFY_REGIMES
+           and perception[head] == learned):
+        head += 1
+    parts = [p for p in [main.slice(0, head), *iql, main.slice(head)] if p.num_rows]
+    if not parts:
+        return main
+    return pa.concat_tables([p.cast(parts[0].schema) for p in parts]).combine_chunks()
+
+
+def run(ctx):
+    """evaluate: one episodes table (`merged_episodes`) and eval_flights' MCAP log."""
+    import shutil
+
+    import pyarrow.parquet as pq
+
+    main = pq.read_table(ctx.input("eval_flights.episodes"))
+    iql = [pq.read_table(ctx.input(f"eval_{n}.episodes")) for n in IQL if ctx.has_input(f"eval_{n}.episodes")]
+    table = merged_episodes(main, iql, str(ctx.cfg.perception.eval_backend))
+    pq.write_table(table, ctx.output("episodes"), compression="zstd", row_group_size=ROW_GROUP)
+    shutil.copyfile(ctx.input("eval_flights.mcap"), ctx.output("mcap"))
+    ctx.summary.update(episodes=table.num_rows, policies=list(dict.fromkeys(table.column("policy").to_pylist())))

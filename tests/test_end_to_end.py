@@ -87,8 +87,8 @@ def test_every_stage_runs_and_writes_its_artifacts(tiny_run):
     project, results = tiny_run
     names = [r["stage"] for r in results]
     for stage in ("scene", "expert", "augment", "perception_train", "heatmaps", "bc@plain", "bc@centroid",
-                  "dagger@plain", "dagger@centroid", "failures", "iql@full", "iql@head", "evaluate", "report",
-                  "search", "bc@verify", "dagger@verify"):
+                  "dagger@plain", "dagger@centroid", "failures", "iql@full", "iql@head", "eval_flights",
+                  "eval_iql@full", "eval_iql@head", "evaluate", "report", "search", "bc@verify", "dagger@verify"):
         assert stage in names
     assert [r["stage"] for r in results if r["status"] != "ran"] == []
     shown = json.loads(singer(project, "show", "evaluate", "--json").stdout)
@@ -199,7 +199,7 @@ def test_changing_bc_epochs_reruns_only_bc_and_what_depends_on_it(tiny_run):
     change = ("profile=tiny", f"bc.epochs={epochs + 1}")
     plan = {r["stage"]: r for r in json.loads(singer(project, "run", "--dry-run", *change, "--json").stdout)}
     rerun = {"bc@plain", "bc@centroid", "bc@verify", "dagger@plain", "dagger@centroid", "dagger@verify", "failures",
-             "iql@full", "iql@head", "evaluate", "report"}
+             "iql@full", "iql@head", "eval_flights", "eval_iql@full", "eval_iql@head", "evaluate", "report"}
     assert {s for s, r in plan.items() if r["status"] == "would-run"} == rerun
     assert any("bc.epochs" in reason for reason in plan["bc@plain"]["reasons"]), plan["bc@plain"]["reasons"]
     statuses = {r["stage"]: r["status"] for r in json.loads(singer(project, "run", "bc@plain", *change, "--json").stdout)}
@@ -229,8 +229,18 @@ def test_verify_values_rerun_only_the_stages_that_read_them(tiny_run):
         rows = json.loads(singer(project, "run", "--dry-run", "profile=tiny", *overrides, "--json").stdout)
         return {r["stage"] for r in rows if r["status"] == "would-run"}
 
-    assert would_run("verify.search_per_object=2") == {"evaluate", "report"}
-    assert would_run("verify.absent_demos_per_query=1") == {"search", "bc@verify", "dagger@verify", "evaluate", "report"}
+    assert would_run("verify.search_per_object=2") == {"eval_flights", "evaluate", "report"}
+    assert would_run("verify.absent_demos_per_query=1") == {"search", "bc@verify", "dagger@verify", "eval_flights",
+                                                            "evaluate", "report"}
+
+
+def test_an_iql_budget_change_reruns_only_that_policy_and_its_flights(tiny_run):
+    """Each IQL policy is flown by a stage of its own (eval_iql@full / @head): an IQL ablation
+    leaves every other policy's flights cached (eval_flights), and only evaluate merges again."""
+    project, _ = tiny_run
+    rows = json.loads(singer(project, "run", "--dry-run", "profile=tiny", "iql.steps_full=1234", "--json").stdout)
+    assert {r["stage"] for r in rows if r["status"] == "would-run"} == {"iql@full", "eval_iql@full", "evaluate",
+                                                                           "report"}
 
 
 def test_a_two_seed_study_runs_end_to_end(tiny_run):
@@ -264,7 +274,7 @@ def test_a_two_seed_study_runs_end_to_end(tiny_run):
     assert all(e["producer"]["name"] == "evaluate" for e in tree["inputs"])
 
 
-def test_leaving_stages_out_reruns_only_evaluate_and_report_without_them(tiny_run):
+def test_leaving_stages_out_reruns_only_the_evaluation_and_report_without_them(tiny_run):
     """`engine.skip=[search,failures,dagger@plain]` (what the scale study runs): the verify and
     IQL variants go with their inputs, every kept stage stays cached, and evaluate flies only
     the policies the run has, under a key of its own."""
@@ -272,8 +282,9 @@ def test_leaving_stages_out_reruns_only_evaluate_and_report_without_them(tiny_ru
     skip = "engine.skip=[search,failures,dagger@plain]"
     rows = json.loads(singer(project, "run", "profile=tiny", skip, "--json").stdout)
     statuses = {r["stage"]: r["status"] for r in rows}
-    assert {s for s, v in statuses.items() if v == "ran"} == {"evaluate", "report"}
-    assert not {"search", "bc@verify", "dagger@verify", "dagger@plain", "failures", "iql@full", "iql@head"} & set(statuses)
+    assert {s for s, v in statuses.items() if v == "ran"} == {"eval_flights", "evaluate", "report"}
+    assert not {"search", "bc@verify", "dagger@verify", "dagger@plain", "failures", "iql@full", "iql@head",
+                "eval_iql@full", "eval_iql@head"} & set(statuses)
     exported = project / "episodes-skip.parquet"
     singer(project, "export", "profile=tiny", skip, "evaluate.episodes", str(exported))
     flown = pq.read_table(exported, columns=["policy", "regime"]).to_pylist()
