@@ -84,7 +84,7 @@ stages:
 
   # Listed before iql, so that with engine.jobs = 2 it starts beside iql@full (the order breaks ties).
   eval_flights:  # every policy but IQL's, the verification regimes, the oracle re-flight
-    run: stages.evaluate:fly_policies
+    run: stages.eval_flights:fly_policies
     params: [evaluate, sim, rollout, camera, perception, expert.mpc, augment, expert.altitude_band_m,
              expert.clearance_m, verify.threshold, verify.consecutive, verify.search_per_object,
              verify.distractor_per_object, verify.absent_per_query]
@@ -109,7 +109,7 @@ stages:
 
   eval_iql:  # each IQL policy's flights: an IQL ablation recomputes only the flights of what it changed
     foreach: [full, head]
-    run: stages.evaluate:fly_iql
+    run: stages.eval_flights:fly_iql
     params: [evaluate.queries, evaluate.unseen_per_object, evaluate.hard_heldout_per_branch, sim, rollout, camera,
              perception, expert.mpc, augment]
     files: [perception.clipseg.path]

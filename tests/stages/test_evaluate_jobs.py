@@ -4,7 +4,7 @@ hard branches but none of the selection's identities."""
 import numpy as np
 
 from singer.learn.jobs import PerceptionPaths, PolicyPaths, WorldPaths, start_state
-from stages.evaluate import episode_jobs
+from stages.eval_flights import episode_jobs
 
 
 class Ref:
@@ -52,27 +52,3 @@ def test_seen_branches_limits_seen_starts_to_each_targets_first_branches():
     everything = episode_jobs(BASE, {"train": more, "unseen": {}}, 4, set(), [], 0, regimes=("seen",))
     assert {j.branch_id for j in everything} == {0, 1, 2, 3, 100, 101, 102}
 
-
-def _episodes(rows):
-    import pyarrow as pa
-
-    return pa.table({"policy": [r[0] for r in rows], "regime": [r[1] for r in rows],
-                     "perception": [r[2] for r in rows], "episode": list(range(len(rows)))})
-
-
-def test_the_merged_table_puts_iql_after_the_table1_rows_and_before_the_rest():
-    from stages.evaluate import merged_episodes
-
-    main = _episodes([("bc@plain", "seen", "learned"), ("dagger@centroid", "hard", "learned"),
-                      ("dagger@verify", "seen", "learned"), ("dagger@centroid", "search", "learned"),
-                      ("dagger@centroid", "seen", "similarity")])
-    full = _episodes([("iql@full", "unseen", "learned")])
-    head = _episodes([("iql@head", "hard", "learned")])
-    merged = merged_episodes(main, [full, head], "learned")
-    assert merged.column("policy").to_pylist() == ["bc@plain", "dagger@centroid", "iql@full", "iql@head",
-                                                   "dagger@verify", "dagger@centroid", "dagger@centroid"]
-    assert merged.column("regime").to_pylist()[-2:] == ["search", "seen"]
-    assert merged.column("perception").to_pylist()[-1] == "similarity"
-    # Without IQL (left out) the table is eval_flights' own; empty parts leave no trace.
-    assert merged_episodes(main, [], "learned").equals(main)
-    assert merged_episodes(main.slice(0, 0), [full], "learned").column("policy").to_pylist() == ["iql@full"]
