@@ -26,14 +26,11 @@ import numpy as np
 from dataclasses import replace
 
 from singer.learn.jobs import job_for, references_by_branch
+from singer.report.tables import TABLE1_POLICIES as TABLE1
+from singer.report.tables import VERIFY_POLICY as VERIFY
+from singer.report.tables import VERIFY_REGIMES
 from stages.common import derive_seed, load_field, load_scene, rng_for, world_paths, write_table
 from stages.flights import fly_many, job_base
-
-TABLE1 = ["bc@plain", "dagger@plain", "bc@centroid", "dagger@centroid"]
-IQL = ["iql@full", "iql@head"]
-VERIFY = "dagger@verify"
-VERIFY_REGIMES = ("search", "distractor", "absent")
-
 
 def episode_jobs(base: dict, refs: dict, seen_per_object: int, launches: dict, hard: list, seed: int,
                  regimes=("seen", "unseen", "hard"), queries=None, heldout_per_branch: int = 0,
@@ -134,8 +131,9 @@ def expert_path_lengths(field, starts_by_target: dict, goals: dict, seed: int, b
 
 def _evaluation(ctx) -> dict:
     """What every evaluation stage shares: the training and unseen references, the unseen
-    launches (`unseen_per_object` per object), the failure stage's hard branches, the
-    queries (`evaluate.queries`) and the learned backend's name."""
+    launches (`unseen_per_object` per object), the failure stage's hard branches and the
+    regimes flown from them (none without them), the queries (`evaluate.queries`) and the
+    learned backend's name."""
     import pyarrow.parquet as pq
 
     cfg = ctx.cfg.evaluate
@@ -156,7 +154,7 @@ def _evaluation(ctx) -> dict:
         scene = load_scene(paths["ply"], paths["meta"])
         queries = {scene.target(str(q)).query for q in cfg.queries}
     return {"refs": refs, "launches": launches, "hard": hard, "queries": queries,
-            "learned": str(ctx.cfg.perception.eval_backend)}
+            "hard_regimes": ("hard", "hard_heldout") if hard else (), "learned": str(ctx.cfg.perception.eval_backend)}
 
 
 EPISODE_COLUMNS = ("policy", "regime", "perception", "query", "episode", "branch_id", "outcome", "success",
@@ -246,7 +244,7 @@ def fly_policies(ctx):
     cfg = ctx.cfg.evaluate
     ev = _evaluation(ctx)
     learned = ev["learned"]
-    policies = _present(ctx, TABLE1 + [VERIFY])
+    policies = _present(ctx, [*TABLE1, VERIFY])
     paths = world_paths(ctx)
 
     # The verification regimes' starts, and the expert's RRT* path length from each (SPL).
@@ -277,9 +275,8 @@ def fly_policies(ctx):
     flights_out = _Flights(ctx, ev, seen_per_object=int(cfg.seen_per_object), seen_branches=cfg.get("seen_branches"),
                            mcap_episodes=int(cfg.mcap_episodes), arrival_rule=(float(v.threshold), int(v.consecutive)))
 
-    hard_regimes = ("hard", "hard_heldout") if ev["hard"] else ()
-    plan = [(name, learned, ("seen", "unseen", *hard_regimes) if name == "dagger@centroid" else ("seen", "unseen"))
-            for name in TABLE1 if name in policies]
+    plan = [(name, learned, ("seen", "unseen", *ev["hard_regimes"]) if name == "dagger@centroid"
+             else ("seen", "unseen")) for name in TABLE1 if name in policies]
     plan += [(VERIFY, learned, ("seen", "unseen"))] if VERIFY in policies else []
     flights = [(name, backend, regimes, ()) for name, backend, regimes in plan]
     if entries:
@@ -321,8 +318,7 @@ def fly_iql(ctx):
     policy it changed, and the rest of the evaluation does not wait for IQL's training."""
     ev = _evaluation(ctx)
     name = f"iql@{ctx.variant}"
-    hard_regimes = ("hard", "hard_heldout") if ev["hard"] else ()
     flights_out = _Flights(ctx, ev)
-    flights_out.fly([(name, ev["learned"], ("unseen", *hard_regimes), ())], f"evaluate {name} ({ev['learned']})")
+    flights_out.fly([(name, ev["learned"], ("unseen", *ev["hard_regimes"]), ())], f"evaluate {name} ({ev['learned']})")
     flights_out.write(ctx.output("episodes"))
     ctx.summary.update(episodes=len(flights_out.rows["policy"]), policy=name)

@@ -100,6 +100,14 @@ def _note(error: BaseException, index: int, item: Any) -> BaseException:
     return error
 
 
+def _call(fn: Callable, items: list, index: int) -> Any:
+    """fn(items[index]) in this process, an error noting the item."""
+    try:
+        return fn(items[index])
+    except Exception as error:
+        raise _note(error, index, items[index])
+
+
 _worker_seen: set[str] | None = None
 
 
@@ -134,13 +142,7 @@ class InlineExecutor(Executor):
     kind = "inline"
 
     def map(self, fn, items, desc=None, log=None):
-        results = []
-        for index, item in enumerate(progress(items, total=len(items), desc=desc, log=log)):
-            try:
-                results.append(fn(item))
-            except Exception as error:
-                raise _note(error, index, item)
-        return results
+        return [_call(fn, items, index) for index in progress(range(len(items)), total=len(items), desc=desc, log=log)]
 
 
 class ProcessExecutor(Executor):
@@ -175,16 +177,21 @@ class ProcessExecutor(Executor):
         try:
             for future in progress(as_completed(futures), total=len(items), desc=desc, log=log):
                 index = futures[future]
-                try:
-                    results[index], loaded = future.result()
-                    self.loaded_modules.update(loaded)
-                except Exception as error:
-                    raise _note(error, index, items[index])
+                results[index] = self._result(future, items, index)
         except BaseException:
             for future in futures:
                 future.cancel()
             raise
         return results
+
+    def _result(self, future, items, index):
+        """A pool item's result; the modules its worker loaded go to `loaded_modules`."""
+        try:
+            result, loaded = future.result()
+        except Exception as error:
+            raise _note(error, index, items[index])
+        self.loaded_modules.update(loaded)
+        return result
 
     def close(self) -> None:
         if self._pool is not None:
@@ -251,19 +258,12 @@ class SharedCoresExecutor(ProcessExecutor):
             while pending or running:
                 for future in [f for f in running if f.done()]:
                     index = running.pop(future)
-                    try:
-                        results[index], loaded = future.result()
-                        self.loaded_modules.update(loaded)
-                    except Exception as error:
-                        raise _note(error, index, items[index])
+                    results[index] = self._result(future, items, index)
                     yield
                 cores = self.share() if pending else 0
                 if cores == 1 and not running:
                     index = pending.popleft()
-                    try:
-                        results[index] = fn(items[index])
-                    except Exception as error:
-                        raise _note(error, index, items[index])
+                    results[index] = _call(fn, items, index)
                     yield
                     continue
                 while pending and cores > 1 and len(running) < cores:
