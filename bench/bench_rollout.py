@@ -119,9 +119,6 @@ class _PinnedTorchThreads:
     def __getattr__(self, name):
         return getattr(self._renderer, name)
 
-    def __getattr__(self, name):
-        return getattr(self._renderer, name)
-
 
 def _ceiling(fly, size: int, max_frames: int = 400) -> dict:
     """Upper bounds on steps/s from the measured parts (see the module docstring)."""

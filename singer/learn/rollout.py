@@ -68,6 +68,26 @@ def fly_policy(episode, runtime, backend, query: str, *, expert=None, reference=
                             keep_images=[keep_images], keep_features=[keep_features])[0]
 
 
+# The fewest rows a batch's perception and policy forwards run on once episodes finish.
+# PyTorch's CPU convolution hands a batch of 16 or more to oneDNN at any thread count (below
+# that, 1x1 kernels on one thread and tiny inputs take its own im2col path, whose sums round
+# differently), and oneDNN computes each row of a batch the same whatever the batch size.
+# So a running row's heatmap and command have the same bits as in the full batch.
+MIN_FORWARD_ROWS = 16
+
+
+def forward_rows(active: np.ndarray) -> np.ndarray:
+    """The rows (sorted indices) the forwards run on this step: the running rows, padded with
+    the first finished ones up to `MIN_FORWARD_ROWS` (or the whole batch, if smaller). A pure
+    function of which rows still run, so results stay a function of batch membership."""
+    active = np.asarray(active, bool)
+    running = np.flatnonzero(active)
+    floor = min(active.size, MIN_FORWARD_ROWS)
+    if running.size >= floor:
+        return running
+    return np.sort(np.concatenate([running, np.flatnonzero(~active)[:floor - running.size]]))
+
+
 def _render_rows(renderer, episodes, true_states: np.ndarray, rows: np.ndarray, need_weights: bool):
     """(rgb (R, H, W, 3) uint8, label weights (R, H, W, L) or None) of the running rows: one
     `render_states` call when the renderer batches, else frame by frame."""
@@ -92,8 +112,9 @@ def fly_policy_batch(episodes, model, backend, queries, *, renderer=None, expert
     `renderer`: renders the frames (`render_states` for a batch when it has one); None uses
     each episode's own renderer. `references[i]` (or None) is what the expert tracks for row
     i: rows with one, when `expert` is given, are labeled. Lists are per row. A finished
-    episode leaves the batch; the perception and policy forwards keep their shape (the row
-    repeats its last frame), so no row's result depends on when the others end.
+    episode leaves the batch: it is no longer rendered or stepped, and the perception and
+    policy forwards drop it once at least `MIN_FORWARD_ROWS` rows remain (`forward_rows`), so
+    no running row's result depends on when the others end.
     `timings`, if given, accumulates seconds per part (render, heatmap, features, policy,
     expert, step). `arrival_rule` (a `singer.policy.arrival.ArrivalRule`), for a policy with
     an arrival output: a row whose probability stays above the threshold for the rule's
@@ -155,7 +176,7 @@ def fly_policy_batch(episodes, model, backend, queries, *, renderer=None, expert
         for i, ep in enumerate(episodes):
             phases[i].reset(bool(ep.log().in_view[-1]), float(ts[i]))
     active = np.array([not ep.done for ep in episodes])
-    rgb = weights = None
+    rgb = weights = heat = feats = colored = None
     while active.any():
         rows = np.flatnonzero(active)
         t0 = clock()
@@ -168,13 +189,20 @@ def fly_policy_batch(episodes, model, backend, queries, *, renderer=None, expert
         if weights is not None:
             weights[rows] = weight_rows
         t1 = clock()
-        heat = backend.heatmaps_rows(rgb, weights, queries)
+        fwd = forward_rows(active)
+        heat_fwd = backend.heatmaps_rows(rgb[fwd], None if weights is None else weights[fwd],
+                                         [queries[i] for i in fwd])
         t2 = clock()
-        feats = centroid_features_batch(heat)
-        colored = turbo(heat)
+        feats_fwd = centroid_features_batch(heat_fwd)
+        colored_fwd = turbo(heat_fwd)
+        if heat is None:
+            heat = np.zeros((size, *heat_fwd.shape[1:]), heat_fwd.dtype)
+            feats = np.zeros((size, *feats_fwd.shape[1:]), feats_fwd.dtype)
+            colored = np.zeros((size, *colored_fwd.shape[1:]), colored_fwd.dtype)
+        heat[fwd], feats[fwd], colored[fwd] = heat_fwd, feats_fwd, colored_fwd
         t3 = clock()
         commands, head = runtime.act(colored if show_heatmap else rgb, states, feats[:, :3] if use_centroid else None,
-                                     ts, active)
+                                     ts, active, rows=fwd)
         t4 = clock()
         spent["render"] += t1 - t0
         spent["heatmap"] += t2 - t1
@@ -221,7 +249,7 @@ def fly_policy_batch(episodes, model, backend, queries, *, renderer=None, expert
             log.policy_cmds.append(u)
             log.executed_cmds.append(executed)
             log.history.append(runtime.history_features(i))
-            log.centroid.append(feats[i])
+            log.centroid.append(feats[i].copy())  # feats is rewritten next step
             if keep_images[i]:
                 log.rgb.append(rgb[i].copy())
                 log.heatmap.append(np.clip(np.round(heat[i] * 255.0), 0, 255).astype(np.uint8))

@@ -7,6 +7,7 @@ import torch
 
 from singer.policy.history import HISTORY_DIM, HistoryBuffer, _check_command, _check_state
 from singer.policy.svnet import CENTROID_DIM, SVNet, command_state_from, images_to_tensor, vision_state_from
+from singer.sim.frames import RATE_BOUND, THRUST_BOUNDS
 
 
 def inference_layout(model: SVNet) -> SVNet:
@@ -17,7 +18,6 @@ def inference_layout(model: SVNet) -> SVNet:
     (`save_policy` writes contiguous tensors)."""
     model.vision.encoder.to(memory_format=torch.channels_last)
     return model
-from singer.sim.frames import RATE_BOUND, THRUST_BOUNDS
 
 
 def clamp_command(command) -> np.ndarray:
@@ -119,10 +119,11 @@ class PolicyRuntime:
 class PolicyBatchRuntime:
     """B episodes in lockstep through one SV-Net forward per control step.
 
-    Every `act` runs the network on all B rows, finished ones included (they repeat their
-    last inputs and their outputs are ignored): a batched forward is not bit-identical across
-    batch sizes, so a fixed shape keeps each row's commands independent of when the other
-    episodes of its batch end. Each row keeps its own history, as `PolicyRuntime` does.
+    `act` runs the network on the rows it is given (all B by default); finished rows among
+    them repeat their last inputs and their outputs are ignored. Which rows go in is the
+    caller's choice (`singer.learn.rollout.forward_rows`): a batched forward is not
+    bit-identical across every batch size. Each row keeps its own history, as
+    `PolicyRuntime` does.
     """
 
     def __init__(self, model: SVNet, size: int, device: str = "cpu") -> None:
@@ -162,10 +163,12 @@ class PolicyBatchRuntime:
         return self._history_rows[row].copy()
 
     def act(self, images: np.ndarray, states: np.ndarray, centroids: np.ndarray | None, ts: np.ndarray,
-            active: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+            active: np.ndarray, rows: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
         """images (B, H, W, 3) uint8, states (B, 10), centroids (B, 3) or None, ts (B,), active
         (B,) bool: rows whose episode is still running (only they advance their history).
-        Returns the clamped commands (B, 4) float64 and the command head's inputs (B, F)."""
+        `rows`: the rows the network runs on (sorted indices, every active row among them;
+        None: all B). Returns the clamped commands (B, 4) float64 and the command head's
+        inputs (B, F); rows left out get zeros (and a zero arrival probability)."""
         b = self.size
         w, h = self.config.image_size
         images = np.asarray(images)
@@ -180,7 +183,13 @@ class PolicyBatchRuntime:
             centroids = np.asarray(centroids, dtype=np.float64)
             if centroids.shape != (b, CENTROID_DIM) or not np.all(np.isfinite(centroids)):
                 raise ValueError(f"centroids must be finite ({b}, {CENTROID_DIM}), got {centroids.shape}")
-        for row in np.flatnonzero(active):
+        live = np.asarray(active, bool)
+        rows = np.arange(b) if rows is None else np.asarray(rows, np.int64)
+        if rows.size == 0 or np.any(np.diff(rows) <= 0) or rows[0] < 0 or rows[-1] >= b:
+            raise ValueError(f"rows must be sorted, distinct indices into the batch of {b}, got {rows}")
+        if not np.all(np.isin(np.flatnonzero(live), rows)):
+            raise ValueError("act: every active row must be among the rows forwarded")
+        for row in np.flatnonzero(live):
             if self._reset_t[row] is None:
                 raise RuntimeError(f"PolicyBatchRuntime.act: row {row} was never reset")
             state = _check_state(states[row])
@@ -197,20 +206,35 @@ class PolicyBatchRuntime:
         def tensor(x):
             return torch.as_tensor(np.asarray(x, dtype=np.float32), device=self.device)
 
+        every = rows.size == b
+        pick = (lambda x: x) if every else (lambda x: x[rows])  # noqa: E731 (no copy for the full batch)
         with torch.no_grad():
             features = self.model.command_features(
-                images_to_tensor(images).to(self.device), tensor(vision_state_from(states)),
-                tensor(command_state_from(states)), tensor(self._history_rows),
-                tensor(centroids) if self.config.centroid else None)
+                images_to_tensor(pick(images)).to(self.device), tensor(vision_state_from(pick(states))),
+                tensor(command_state_from(pick(states))), tensor(pick(self._history_rows)),
+                tensor(pick(centroids)) if self.config.centroid else None)
             out = self.model.command(features)
+            arrival = None
             if self.model.arrival is not None:
                 logit = self.model.arrival(features).squeeze(-1)
-                self.last_arrival = torch.sigmoid(logit.double()).to("cpu").numpy()
+                arrival = torch.sigmoid(logit.double()).to("cpu").numpy()
         out = out.to("cpu").double().numpy()
-        live = np.asarray(active, bool)
+        features = features.to("cpu").numpy()
+        if not every:
+            out, features, arrival = _scatter(out, rows, b), _scatter(features, rows, b), _scatter(arrival, rows, b)
+        self.last_arrival = arrival
         if not np.all(np.isfinite(out[live])):
             raise FloatingPointError(f"policy produced a non-finite command at t={ts[live]}")
         commands = clamp_command(out)
         for row in np.flatnonzero(live):
             self._last_command[row] = commands[row].copy()
-        return commands, features.to("cpu").numpy()
+        return commands, features
+
+
+def _scatter(values: np.ndarray | None, rows: np.ndarray, size: int) -> np.ndarray | None:
+    """`values` of `rows` placed in a zero array of `size` rows."""
+    if values is None:
+        return None
+    out = np.zeros((size, *values.shape[1:]), values.dtype)
+    out[rows] = values
+    return out

@@ -189,3 +189,49 @@ def test_search_convention_labels_turn_until_the_target_is_confirmed(world):
     confirmed = first + rule.confirm_frames
     assert confirmed + 10 <= len(cmds)
     assert abs(cmds[confirmed + 5:confirmed + 10, 3].mean()) < 0.5 * cmds[1:first, 3].mean()
+
+
+def test_forward_rows_pads_the_running_rows_with_the_first_finished_ones():
+    from singer.learn.rollout import MIN_FORWARD_ROWS, forward_rows
+
+    active = np.zeros(32, bool)
+    active[[3, 20, 31]] = True
+    rows = forward_rows(active)
+    assert rows.size == MIN_FORWARD_ROWS and np.all(np.diff(rows) > 0)
+    assert set(np.flatnonzero(active)) <= set(rows.tolist())
+    assert rows.tolist() == sorted([0, 1, 2, 4, 5, 6, 7, 8, 9, 10, 11, 12, 13, 3, 20, 31])
+    active[:24] = True
+    np.testing.assert_array_equal(forward_rows(active), np.flatnonzero(active))  # enough rows run
+    small = np.array([False, True, False, False])
+    np.testing.assert_array_equal(forward_rows(small), np.arange(4))  # a batch under the floor keeps its shape
+
+
+def test_finished_rows_leave_the_forwards_without_changing_the_running_ones(world, monkeypatch):
+    import singer.learn.rollout as rollout
+
+    scene, _, _, renderer, backend, model = world
+    torch.set_num_threads(1)
+    ks = list(range(20))
+    lengths = [2 if k % 3 else 25 for k in ks]  # 13 rows end at once, 7 keep flying
+    forwarded = []
+    real = backend.heatmaps_rows
+
+    def counting(rgb, weights, queries):
+        forwarded.append(len(queries))
+        return real(rgb, weights, queries)
+
+    monkeypatch.setattr(backend, "heatmaps_rows", counting)
+
+    def fly():
+        forwarded.clear()
+        episodes = [_episode(world, k, max_steps=n) for k, n in zip(ks, lengths)]
+        logs = fly_policy_batch(episodes, model, backend, [e.target.query for e in episodes], renderer=renderer)
+        return logs, list(forwarded)
+
+    compact, rows_compact = fly()
+    monkeypatch.setattr(rollout, "MIN_FORWARD_ROWS", 10**6)  # every step forwards the whole batch
+    full, rows_full = fly()
+    assert set(rows_full) == {20}
+    assert rows_compact[:2] == [20, 20] and set(rows_compact[2:]) == {16}
+    for a, b in zip(compact, full):
+        _same(a, b)

@@ -65,3 +65,26 @@ def test_clamp_and_bad_input():
         rt.act(np.zeros((H, W, 3), np.uint8), s, None, 0.0)
     with pytest.raises(ValueError, match="reset time"):
         rt.act(np.zeros((H, W, 3), np.uint8), s, np.zeros(3), 0.3)
+
+
+def test_the_batch_runtime_forwards_only_the_rows_it_is_given():
+    from singer.policy.runtime import PolicyBatchRuntime
+
+    rng = np.random.default_rng(0)
+    images = rng.integers(0, 255, (4, H, W, 3), dtype=np.uint8)
+    states = np.tile(hover_state([0.0, 0.0, 1.0], yaw=0.2), (4, 1))
+    runtime = PolicyBatchRuntime(_model(centroid=False).eval(), 4)
+    for row in range(4):
+        runtime.reset(row, states[row], 0.0)
+    active = np.array([True, False, True, False])
+    with pytest.raises(ValueError, match="every active row"):
+        runtime.act(images, states, None, np.zeros(4), active, rows=np.array([0, 1]))
+    with pytest.raises(ValueError, match="sorted, distinct"):
+        runtime.act(images, states, None, np.zeros(4), active, rows=np.array([2, 0]))
+    commands, head = runtime.act(images, states, None, np.zeros(4), active, rows=np.array([0, 2]))
+    assert np.all(head[[1, 3]] == 0.0) and np.any(head[[0, 2]] != 0.0)
+    alone = PolicyBatchRuntime(_model(centroid=False).eval(), 4)
+    for row in range(4):
+        alone.reset(row, states[row], 0.0)
+    _, every_head = alone.act(images, states, None, np.zeros(4), active)  # all four rows
+    assert every_head.shape == head.shape and np.any(every_head[[1, 3]] != 0.0)
