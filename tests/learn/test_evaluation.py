@@ -1,10 +1,10 @@
-"""The evaluation's job lists: every regime's starts, and held-out hard starts that share the
-hard branches but none of the selection's identities."""
+"""The evaluation protocol: every regime's starts (held-out hard starts share the hard branches
+but none of the selection's identities), and the episodes table's rows."""
 
 import numpy as np
 
+from singer.learn.evaluation import EPISODE_COLUMNS, EpisodeTable, episode_jobs, with_reference_lengths
 from singer.learn.jobs import PerceptionPaths, PolicyPaths, WorldPaths, start_state
-from stages.eval_flights import episode_jobs
 
 
 class Ref:
@@ -52,3 +52,27 @@ def test_seen_branches_limits_seen_starts_to_each_targets_first_branches():
     everything = episode_jobs(BASE, {"train": more, "unseen": {}}, 4, set(), [], 0, regimes=("seen",))
     assert {j.branch_id for j in everything} == {0, 1, 2, 3, 100, 101, 102}
 
+
+
+def _result(outcome: str, steps: int, declared: bool = False) -> dict:
+    return {"outcome": outcome, "final_distance": 1.5, "times": np.arange(steps) * 0.05,
+            "true_states": np.ones((steps, 10)), "declared": declared, "ever_at_target": outcome == "success",
+            "path_length_m": 2.0, "first_in_view_s": 0.1}
+
+
+def test_the_episode_table_has_a_row_per_flight_and_the_seen_success_per_policy():
+    import pyarrow as pa
+
+    jobs = with_reference_lengths(episode_jobs(BASE, REFS, 2, {500}, [], 0, regimes=("seen", "unseen")))
+    assert {j.extra["shortest_path_m"] for j in jobs} == {0.0}  # Ref stands still
+    table = EpisodeTable()
+    seen = [j for j in jobs if j.regime == "seen"]
+    table.add("bc@plain", "learned", seen, [_result("success", 3)] + [_result("collision", 2)] * (len(seen) - 1))
+    table.add("dagger@plain", "learned", jobs[-1:], [_result("success", 4, declared=True)])
+    assert len(table) == len(seen) + 1 and tuple(table.rows) == EPISODE_COLUMNS
+    assert table.seen_success(["bc@plain", "dagger@plain"]) == {"bc@plain": 1 / len(seen), "dagger@plain": 0.0}
+    assert table.rows["declared_at_target"][-1] and table.rows["steps"][:2] == [3, 2]
+    columns = pa.table(table.columns())
+    assert columns.schema.field("traj_pos_m").type == pa.list_(pa.float32())
+    assert columns.column("traj_pos_m")[0].as_py() == [1.0] * 9
+    assert table.logged == []  # no job kept its frames

@@ -1,0 +1,207 @@
+"""The evaluation protocol's job lists and its episodes table.
+
+Regimes: `seen` (rollouts from training branches, `seen_per_object` per object), `unseen`
+(the expert's new launches), `hard` (the failure collection's hard branches, same starts),
+`hard_heldout` (fresh start perturbations of the hard branches, `heldout_per_branch` each,
+identities the selection never flew: Table 3 without the selection bias), and the
+verification regimes `search`, `distractor` and `absent` (`singer.learn.regimes`), flown from
+their own starts.
+
+`EpisodeTable` turns flown jobs into the rows of the episodes table: one row per episode,
+with whether the policy declared, where it was, the path it flew, the expert's (RRT*) path
+length from its start, and when the target was first in view.
+"""
+
+from __future__ import annotations
+
+import functools
+from dataclasses import replace
+
+import numpy as np
+
+from singer.learn.jobs import PolicyJob, job_for
+from singer.learn.world import derive_seed, rng_for
+
+EPISODE_COLUMNS = ("policy", "regime", "perception", "query", "episode", "branch_id", "outcome", "success",
+                   "collision", "final_distance_m", "steps", "traj_pos_m", "declared", "declared_at_target",
+                   "ever_at_target", "path_length_m", "shortest_path_m", "first_in_view_s")
+
+
+def episode_jobs(base: dict, refs: dict, seen_per_object: int, launches: set, hard: list, seed: int,
+                 regimes=("seen", "unseen", "hard"), queries=None, heldout_per_branch: int = 0,
+                 seen_branches: int | None = None, **fields) -> list[PolicyJob]:
+    """The jobs of the paper's regimes. `refs`: {"train": {branch: (target id, query, ref)},
+    "unseen": {...}}; `launches`: the unseen branches to fly; `hard`: the failure stage's
+    [{branch_id, identity}]. `seen_branches`: the seen starts cycle over each target's first
+    that many training branches (by id) instead of all of them, so runs trained on more
+    branches of the same planner tree (nested branch sets) fly the very same seen starts."""
+    jobs = []
+    _job = functools.partial(_regime_job, **fields)
+    if "seen" in regimes:
+        by_target: dict[int, list[int]] = {}
+        for b, (tid, _, _) in sorted(refs["train"].items()):
+            by_target.setdefault(tid, []).append(b)
+        for tid, branches in sorted(by_target.items()):
+            branches = branches[: int(seen_branches)] if seen_branches else branches
+            for k in range(seen_per_object):
+                b = branches[k % len(branches)]
+                jobs.append(_job(base, refs["train"][b], b, "seen", [seed, "eval-seen", b, k]))
+    if "unseen" in regimes:
+        for b in sorted(launches):
+            jobs.append(_job(base, refs["unseen"][b], b, "unseen", [seed, "eval-unseen", b], perturb=False))
+    if "hard" in regimes:
+        for h in hard:
+            b = int(h["branch_id"])
+            jobs.append(_job(base, refs["train"][b], b, "hard", list(h["identity"])))
+    if "hard_heldout" in regimes:
+        # Fresh perturbations of the hard branches: same branches, identities no selection flew.
+        for b in sorted({int(h["branch_id"]) for h in hard}):
+            for k in range(int(heldout_per_branch)):
+                jobs.append(_job(base, refs["train"][b], b, "hard_heldout", [seed, "eval-hard-heldout", b, k]))
+    return [j for j in jobs if queries is None or j.query in queries]
+
+
+def _regime_job(base, ref_entry, branch_id, regime, identity, **fields):
+    return job_for(base, ref_entry, branch_id, identity, regime=regime, randomize_dynamics=False, **fields)
+
+
+def verification_jobs(base: dict, refs: dict, entries: list[dict], seed: int, **fields) -> list[PolicyJob]:
+    """Jobs of `verification_starts` entries: the entry's own start, unperturbed; the
+    branch's reference only fills the record (nothing is labelled in evaluation)."""
+    jobs = []
+    for e in entries:
+        tid, _, ref = refs[e["branch_id"]]
+        jobs.append(_regime_job(base, (e["target_id"], e["query"], ref), e["branch_id"], e["regime"],
+                                [seed, f"eval-{e['regime']}", e["query"], e["k"]], start=tuple(e["start"].tolist()),
+                                perturb=False, extra={"shortest_path_m": e["shortest_path_m"]}, **fields))
+    return jobs
+
+
+def verification_starts(scene, field, camera, first_branch: dict, queries, *, seed: int, search_per_object: int,
+                        distractor_per_object: int, absent_per_query: int, altitude_band, clearance: float) -> list[dict]:
+    """The verification regimes' starts: [{regime, target_id, query, branch_id, start, k}].
+    `first_branch`: target id -> a training branch id (its reference fills the job record);
+    `queries`: only these targets (None: all)."""
+    from singer.learn.regimes import absent_queries, distractor_starts, free_starts, search_starts
+
+    band = [float(x) for x in altitude_band]
+    clearance = float(clearance)
+    out = []
+    for ti, target in enumerate(scene.targets):
+        if ti not in first_branch or (queries is not None and target.query not in queries):
+            continue
+        for k, s in enumerate(search_starts(scene, field, camera, target, int(search_per_object),
+                                            rng_for(seed, "eval-search", target.query), altitude_band=band,
+                                            clearance=clearance)):
+            out.append({"regime": "search", "target_id": ti, "query": target.query, "start": s, "k": k})
+        for distractor in scene.distractors.get(target.query, [])[:1]:
+            for k, s in enumerate(distractor_starts(scene, field, camera, target, distractor, int(distractor_per_object),
+                                                    rng_for(seed, "eval-distractor", target.query),
+                                                    altitude_band=band, clearance=clearance)):
+                out.append({"regime": "distractor", "target_id": ti, "query": target.query, "start": s, "k": k})
+    targets = sorted(first_branch)
+    for qi, query in enumerate(absent_queries(scene)):
+        for k, s in enumerate(free_starts(scene, field, int(absent_per_query), rng_for(seed, "eval-absent", query),
+                                          altitude_band=band, clearance=clearance)):
+            # The episode measures against some real object; only whether the policy declares counts.
+            out.append({"regime": "absent", "target_id": targets[(qi + k) % len(targets)], "query": query,
+                        "start": s, "k": k})
+    for entry in out:
+        entry["branch_id"] = first_branch[entry["target_id"]]
+    return out
+
+
+def expert_path_lengths(field, starts_by_target: dict, goals: dict, seed: int, band, clearance: float) -> dict:
+    """(target id, start index) -> length (m) of the RRT* path the expert would fly from that
+    start to the target's goal (SPL's shortest path); nan where no path is found."""
+    from singer.expert.plan import plan_paths
+    from singer.report.verification import path_length
+
+    out = {}
+    for ti, starts in sorted(starts_by_target.items()):
+        positions = [np.clip(np.asarray(s)[:3], [-np.inf, -np.inf, band[0]], [np.inf, np.inf, band[1]]) for s in starts]
+        paths = plan_paths(field, positions, goals[ti], seed=derive_seed(seed, "eval-spl", ti) % (2**31),
+                           altitude_band=tuple(band), clearance=clearance)
+        for k, path in enumerate(paths):
+            out[(ti, k)] = float("nan") if path is None else path_length(path)
+    return out
+
+
+def with_shortest_paths(entries: list[dict], field, first_branch: dict, refs_train: dict, seed: int, band,
+                        clearance: float) -> list[dict]:
+    """`entries` (verification starts) with `shortest_path_m` filled in: the expert's RRT* path
+    length from each findable start to its target's goal (nan for the absent regime)."""
+    goals = {tid: refs_train[b][2].x[-1, :3] for tid, b in first_branch.items()}
+    by_target: dict[int, list] = {}
+    for e in entries:
+        if e["regime"] != "absent":
+            by_target.setdefault(e["target_id"], []).append(e)
+    lengths = expert_path_lengths(field, {t: [e["start"] for e in es] for t, es in by_target.items()}, goals, seed,
+                                  [float(x) for x in band], float(clearance))
+    for t, es in by_target.items():
+        for k, e in enumerate(es):
+            e["shortest_path_m"] = lengths[(t, k)]
+    for e in entries:
+        e.setdefault("shortest_path_m", float("nan"))
+    return entries
+
+
+def with_reference_lengths(jobs: list[PolicyJob]) -> list[PolicyJob]:
+    """Jobs whose record carries their reference's path length as the shortest path."""
+    from singer.report.verification import path_length
+
+    return [replace(job, extra={"shortest_path_m": path_length(np.asarray(job.ref_x)[:, :3])}) for job in jobs]
+
+
+class EpisodeTable:
+    """The episodes table's rows (`EPISODE_COLUMNS`), appended policy by policy; the flights
+    that kept their frames are collected in `logged` for the flight log."""
+
+    def __init__(self):
+        self.rows: dict[str, list] = {k: [] for k in EPISODE_COLUMNS}
+        self.logged: list[tuple] = []  # (policy, perception, job, result)
+
+    def add(self, name: str, perception: str, jobs: list[PolicyJob], results: list[dict]) -> None:
+        rows = self.rows
+        for i, (job, res) in enumerate(zip(jobs, results)):
+            rows["policy"].append(name)
+            rows["regime"].append(job.regime)
+            rows["perception"].append(perception)
+            rows["query"].append(job.query)
+            rows["episode"].append(i)
+            rows["branch_id"].append(int(job.branch_id))
+            rows["outcome"].append(res["outcome"])
+            rows["success"].append(res["outcome"] == "success")
+            rows["collision"].append(res["outcome"] == "collision")
+            rows["final_distance_m"].append(float(res["final_distance"]))
+            rows["steps"].append(len(res["times"]))
+            rows["traj_pos_m"].append(np.asarray(res["true_states"])[:, :3].astype(np.float32).reshape(-1).tolist())
+            rows["declared"].append(bool(res["declared"]))
+            rows["declared_at_target"].append(bool(res["declared"]) and res["outcome"] == "success")
+            rows["ever_at_target"].append(bool(res["ever_at_target"]))
+            rows["path_length_m"].append(float(res["path_length_m"]))
+            rows["shortest_path_m"].append(float(job.extra["shortest_path_m"]))
+            rows["first_in_view_s"].append(float(res["first_in_view_s"]))
+            if job.keep_images:
+                self.logged.append((name, perception, job, res))
+
+    def __len__(self) -> int:
+        return len(self.rows["policy"])
+
+    def seen_success(self, names) -> dict[str, float]:
+        """Success rate on the seen regime of each policy in `names` (0 for one with no seen rows)."""
+        rows = self.rows
+        out = {}
+        for name in names:
+            flown = [s for p, r, s in zip(rows["policy"], rows["regime"], rows["success"]) if p == name and r == "seen"]
+            out[name] = float(np.mean(flown)) if flown else 0.0
+        return out
+
+    def columns(self) -> dict:
+        """The rows as Arrow-ready columns (float32 distances and trajectories)."""
+        import pyarrow as pa
+
+        out = dict(self.rows)
+        out["final_distance_m"] = pa.array(out["final_distance_m"], pa.float32())
+        out["traj_pos_m"] = pa.array(out["traj_pos_m"], pa.list_(pa.float32()))
+        return out
