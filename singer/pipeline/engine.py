@@ -39,6 +39,7 @@ from typing import Any, Callable
 from singer.pipeline.closure import Closure, ImportCache, Resolver, distribution_versions, loaded_project_modules, trace
 from singer.pipeline.config import ConfigView, compose_config, declared_tree, get_path, hydra_value, restrict
 from singer.pipeline.errors import PipelineError, is_bad_input
+from singer.pipeline import host
 from singer.pipeline.host import cpu_description
 from singer.pipeline.schema import load_schema, validate_config
 from singer.pipeline.spec import PipelineSpec, Stage, load_spec, split_dep
@@ -769,9 +770,7 @@ class Runner:
         cfg = self.project.executor_config
         if cfg.get("kind", "local") != "local" or cfg.get("workers") is not None:
             return None
-        from singer.pipeline.host import available_cores
-
-        return available_cores()
+        return host.available_cores()
 
     def _child_result(self, stage: Stage, key: str, t0: float, returncode: int, stdout: str) -> StageResult:
         wall = time.perf_counter() - t0
@@ -862,7 +861,7 @@ class Runner:
                 producer, out = split_dep(dep)
                 input_files[dep] = project.spec.stages[producer].outs[out]
             workers_cfg = project.executor_config.get("workers")
-            workers = workers_cfg if isinstance(workers_cfg, int) and workers_cfg > 0 else (os.cpu_count() or 1)
+            workers = workers_cfg if isinstance(workers_cfg, int) and workers_cfg > 0 else host.available_cores()
             ctx = StageContext(
                 stage=stage, key=key, cfg=project.cfg_view(stage), seed=project.seed, store=store,
                 inputs=inputs, input_files=input_files, workdir=workdir,

@@ -25,6 +25,7 @@ from pathlib import Path
 from typing import Any, Callable, Iterable
 
 from singer.pipeline.errors import PipelineError
+from singer.pipeline import host
 from singer.pipeline.progress import progress
 
 
@@ -395,7 +396,7 @@ def make_executor(executor_cfg: dict | None, project: Path) -> Executor:
     kind = cfg.get("kind", "local")
     workers = cfg.get("workers")
     if workers is None:
-        workers = os.cpu_count() or 1
+        workers = host.available_cores()  # the affinity mask: `taskset` and containers narrow it
     if not isinstance(workers, int) or isinstance(workers, bool) or workers < 1:
         raise PipelineError(f"config: executor.workers must be a positive integer or null, got {workers!r}")
     if kind == "local":

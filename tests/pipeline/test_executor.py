@@ -177,3 +177,16 @@ def test_a_fixed_worker_count_is_left_alone(tmp_path, monkeypatch):
     results = run_pipeline(root, None, [])
     # Every stage has the pool the user asked for, beside each other or not.
     assert _where_items_ran(root, results) == {"left": False, "right": False, "after": False}
+
+
+def test_the_default_pool_is_as_wide_as_the_cores_this_process_may_use(tmp_path, monkeypatch):
+    from singer.pipeline import host
+    from singer.pipeline.executor import InlineExecutor, ProcessExecutor, make_executor
+
+    monkeypatch.delenv("SINGER_CORE_SHARE", raising=False)
+    monkeypatch.setattr(host, "available_cores", lambda: 3)  # e.g. `taskset -c 0-2` on a bigger machine
+    wide = make_executor({}, tmp_path)
+    assert isinstance(wide, ProcessExecutor) and wide.workers == 3
+    monkeypatch.setattr(host, "available_cores", lambda: 1)
+    assert isinstance(make_executor({}, tmp_path), InlineExecutor)
+    assert make_executor({"workers": 2}, tmp_path).workers == 2  # a fixed count is the user's
