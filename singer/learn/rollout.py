@@ -71,8 +71,9 @@ def fly_policy(episode, runtime, backend, query: str, *, expert=None, reference=
 # The fewest rows a batch's perception and policy forwards run on once episodes finish.
 # PyTorch's CPU convolution hands a batch of 16 or more to oneDNN at any thread count (below
 # that, 1x1 kernels on one thread and tiny inputs take its own im2col path, whose sums round
-# differently), and oneDNN computes each row of a batch the same whatever the batch size.
-# So a running row's heatmap and command have the same bits as in the full batch.
+# differently), and oneDNN, as measured here, computes each row the same whatever the batch
+# size. So a running row's heatmap and command keep the bits of the full batch
+# (docs/simulation.md, "Less work per frame").
 MIN_FORWARD_ROWS = 16
 
 
