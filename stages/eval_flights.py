@@ -127,10 +127,9 @@ def fly_policies(ctx):
     flights_out = _Flights(ctx, ev, seen_per_object=int(cfg.seen_per_object), seen_branches=cfg.get("seen_branches"),
                            mcap_episodes=int(cfg.mcap_episodes), arrival_rule=(float(v.threshold), int(v.consecutive)))
 
-    plan = [(name, learned, ("seen", "unseen", *ev["hard_regimes"]) if name == "dagger@centroid"
-             else ("seen", "unseen")) for name in TABLE1 if name in policies]
-    plan += [(VERIFY, learned, ("seen", "unseen"))] if VERIFY in policies else []
-    flights = [(name, backend, regimes, ()) for name, backend, regimes in plan]
+    flights = [(name, learned, ("seen", "unseen", *ev["hard_regimes"]) if name == "dagger@centroid"
+                else ("seen", "unseen"), ()) for name in TABLE1 if name in policies]
+    flights += [(VERIFY, learned, ("seen", "unseen"), ())] if VERIFY in policies else []
     if entries:
         # The verification regimes, on the same starts.
         flights += [(name, learned, (), entries) for name in ("dagger@centroid", VERIFY) if name in policies]

@@ -191,8 +191,9 @@ def fly_policy_batch(episodes, model, backend, queries, *, renderer=None, expert
             weights[rows] = weight_rows
         t1 = clock()
         fwd = forward_rows(active)
-        heat_fwd = backend.heatmaps_rows(rgb[fwd], None if weights is None else weights[fwd],
-                                         [queries[i] for i in fwd])
+        sel = slice(None) if fwd.size == size else fwd  # the whole batch: views, not copies
+        heat_fwd = backend.heatmaps_rows(rgb[sel], None if weights is None else weights[sel],
+                                         queries if fwd.size == size else [queries[i] for i in fwd])
         t2 = clock()
         feats_fwd = centroid_features_batch(heat_fwd)
         colored_fwd = turbo(heat_fwd)
@@ -200,7 +201,7 @@ def fly_policy_batch(episodes, model, backend, queries, *, renderer=None, expert
             heat = np.zeros((size, *heat_fwd.shape[1:]), heat_fwd.dtype)
             feats = np.zeros((size, *feats_fwd.shape[1:]), feats_fwd.dtype)
             colored = np.zeros((size, *colored_fwd.shape[1:]), colored_fwd.dtype)
-        heat[fwd], feats[fwd], colored[fwd] = heat_fwd, feats_fwd, colored_fwd
+        heat[sel], feats[sel], colored[sel] = heat_fwd, feats_fwd, colored_fwd
         t3 = clock()
         commands, head = runtime.act(colored if show_heatmap else rgb, states, feats[:, :3] if use_centroid else None,
                                      ts, active, rows=fwd)

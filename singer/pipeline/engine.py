@@ -40,7 +40,6 @@ from singer.pipeline.closure import Closure, ImportCache, Resolver, distribution
 from singer.pipeline.config import ConfigView, compose_config, declared_tree, get_path, hydra_value, restrict
 from singer.pipeline.errors import PipelineError, is_bad_input
 from singer.pipeline import host
-from singer.pipeline.host import cpu_description
 from singer.pipeline.schema import load_schema, validate_config
 from singer.pipeline.spec import PipelineSpec, Stage, load_spec, split_dep
 from singer.store import Store, sha256_json
@@ -74,7 +73,7 @@ def environment() -> dict:
                 continue
         _environment_cache = {
             "host": socket.gethostname(),
-            "cpu": cpu_description(),
+            "cpu": host.cpu_description(),
             "platform": platform.platform(),
             "python": sys.version.split()[0],
             "packages": packages,
