@@ -18,10 +18,10 @@ Shape (keys other than these are an error, so a typo never silently disables som
         outs: {name: file.name}     # outputs: name -> file name
         foreach:                    # optional variants: name -> {dotted.key: value} overrides
           small: {model.width: 8}   #   (Hydra override semantics: `+key` adds, groups work)
-          big:                      #   or {set: overrides, deps: [...], params: [...]}: deps
-            set: {model.width: 64}  #   and params this variant alone adds to the stage's (an
-            deps: [extra.data]      #   ablation that needs one more input keeps the other
-            params: [extra]         #   variants' keys as they were)
+          big:                      #   or {set: overrides, deps: [...], params: [...],
+            set: {model.width: 64}  #   optional_deps: [...]}: deps and params this variant
+            deps: [extra.data]      #   alone adds to the stage's (an ablation that needs one
+            params: [extra]         #   more input keeps the other variants' keys as they were)
         desc: free text             # optional
         publish: reports/latest     # optional: after every run that includes the stage, ran
                                     # or cached, copy its outputs into this project folder
@@ -285,19 +285,26 @@ def load_spec(project: Path, check_imports: bool = True) -> PipelineSpec:
             variants = {}
             variant_deps: dict[str, list[str]] = {}
             variant_params: dict[str, list[str]] = {}
+            variant_optional: dict[str, list[str]] = {}
             for variant, overrides in foreach.items():
                 if not isinstance(variant, str) or not re.match(r"^[A-Za-z0-9_\-]+$", variant):
                     raise _fail(base, f"variant name {variant!r} must match [A-Za-z0-9_-]+")
                 if overrides is None:
                     overrides = {}
-                if isinstance(overrides, dict) and overrides and set(overrides) <= {"set", "deps", "params"} and (
-                        "deps" in overrides or "params" in overrides or isinstance(overrides.get("set"), dict)):
-                    for key, what in (("deps", "'stage.output'"), ("params", "dotted config")):
+                extras = {"deps", "params", "optional_deps"}
+                if isinstance(overrides, dict) and overrides and set(overrides) <= {"set", *extras} and (
+                        extras & set(overrides) or isinstance(overrides.get("set"), dict)):
+                    for key, what in (("deps", "'stage.output'"), ("params", "dotted config"),
+                                      ("optional_deps", "'stage.output'")):
                         extra = overrides.get(key) or []
                         if not isinstance(extra, list) or not all(isinstance(x, str) for x in extra):
                             raise _fail(f"{base}@{variant}", f"`{key}` must be a list of {what} strings, got {extra!r}")
                     variant_deps[variant] = list(overrides.get("deps") or [])
                     variant_params[variant] = list(overrides.get("params") or [])
+                    variant_optional[variant] = list(overrides.get("optional_deps") or [])
+                    both = sorted(set(deps + variant_deps[variant]) & set(optional_deps + variant_optional[variant]))
+                    if both:
+                        raise _fail(f"{base}@{variant}", f"{', '.join(both)} listed in both `deps` and `optional_deps`")
                     overrides = overrides.get("set") or {}
                 if not isinstance(overrides, dict) or not all(isinstance(k, str) for k in overrides):
                     raise _fail(f"{base}@{variant}", f"overrides must be a mapping of dotted keys, got {overrides!r}")
@@ -322,7 +329,8 @@ def load_spec(project: Path, check_imports: bool = True) -> PipelineSpec:
         definitions[base] = dict(run=run, code=code, params=params, files=files, deps=deps, optional_deps=optional_deps,
                                  outs=outs, variants=variants, desc=desc,
                                  publish=publish, variant_deps=variant_deps if variants is not None else {},
-                                 variant_params=variant_params if variants is not None else {})
+                                 variant_params=variant_params if variants is not None else {},
+                                 variant_optional=variant_optional if variants is not None else {})
 
     # Pass 2: expand variants, resolve deps.
     bases: dict[str, list[str]] = {}
@@ -336,7 +344,8 @@ def load_spec(project: Path, check_imports: bool = True) -> PipelineSpec:
             templates: dict[str, str] = {}
             optional: list[str] = []
             required = d["deps"] + (d["variant_deps"].get(variant, []) if variant else [])
-            for index, template in enumerate(required + d["optional_deps"]):
+            optional_templates = d["optional_deps"] + (d["variant_optional"].get(variant, []) if variant else [])
+            for index, template in enumerate(required + optional_templates):
                 is_optional = index >= len(required)
                 dep = template.replace("${variant}", variant) if variant else template
                 for one in _expand_dep(name, dep, definitions, bases):

@@ -104,3 +104,28 @@ def test_a_dep_cannot_be_both_required_and_optional(toy):
                                              "deps: [evaluate@*.score]\n    optional_deps: [evaluate@*.score]"))
     with pytest.raises(PipelineError, match="listed in both `deps` and `optional_deps`"):
         load_spec(toy, check_imports=False)
+
+
+def test_a_variant_may_add_optional_deps_of_its_own(toy, run_statuses):
+    """{optional_deps: [...]} in a variant: only that variant waits for, and keys on, the input;
+    leaving its stage out keeps the variant, which then runs without it."""
+    path = toy / "pipeline.yaml"
+    path.write_text(path.read_text().replace(
+        "    foreach: [small, large]\n", "    foreach:\n      small: {}\n      large: {optional_deps: [rounds.final]}\n"))
+    spec = load_spec(toy, check_imports=False)
+    assert spec.stages["evaluate@large"].optional == ["rounds.final"]
+    assert "rounds.final" not in spec.stages["evaluate@small"].deps
+    kept = spec.without(["rounds"])
+    assert "evaluate@large" in kept.stages and "rounds.final" not in kept.stages["evaluate@large"].deps
+    run_statuses(toy)
+    again = run_statuses(toy, "rounds.count=2")
+    assert again["evaluate@large"] == "ran" and again["evaluate@small"] == "cached"
+
+
+def test_a_variant_dep_cannot_be_both_required_and_optional(toy):
+    path = toy / "pipeline.yaml"
+    path.write_text(path.read_text().replace(
+        "    foreach: [small, large]\n",
+        "    foreach:\n      small: {}\n      large: {deps: [rounds.final], optional_deps: [rounds.final]}\n"))
+    with pytest.raises(PipelineError, match="evaluate@large.*listed in both `deps` and `optional_deps`"):
+        load_spec(toy, check_imports=False)
