@@ -359,12 +359,13 @@ def _mapping_changes(kind: str, new: dict, old: dict, *, show_values: bool) -> l
 
 
 def _flatten(value: Any, prefix: str = "") -> dict[str, Any]:
+    """Dotted path -> leaf value; an empty mapping at the top (a stage without params) has no paths."""
     if isinstance(value, dict) and value:
         out: dict[str, Any] = {}
         for k, v in value.items():
             out.update(_flatten(v, f"{prefix}{k}."))
         return out
-    return {prefix[:-1]: value}
+    return {prefix[:-1]: value} if prefix else {}
 
 
 def _short(value: Any) -> str:

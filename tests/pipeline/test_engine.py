@@ -66,6 +66,18 @@ def test_status_names_the_changed_param(toy, run_statuses):
     assert any("upstream square" in r for r in rows["train@small"].reasons)
 
 
+def test_a_stage_whose_last_param_goes_names_only_that_param(toy, run_statuses):
+    """compare declares no params; with `params: [evaluate]` added and then removed, the reason
+    names evaluate.threshold, not an empty path."""
+    path = toy / "pipeline.yaml"
+    text = path.read_text()
+    path.write_text(text.replace("    deps: [evaluate@*.score]\n", "    params: [evaluate]\n    deps: [evaluate@*.score]\n"))
+    run_statuses(toy)
+    path.write_text(text)
+    reasons = {a.stage: a for a in assess(Project(toy))}["compare"].reasons
+    assert [r for r in reasons if r.startswith("param ")] == ["param evaluate.threshold removed (was 0.5)"], reasons
+
+
 def test_code_edit_makes_every_stage_whose_closure_holds_it_stale(toy, run_statuses):
     run_statuses(toy)
     source = toy / "stages" / "toy.py"
