@@ -82,22 +82,6 @@ stages:
            expert.trajectories, perception_train.weights, perception_train.config, perception_train.embeddings]
     outs: {offline: offline.parquet, hard: hard_branches.json}
 
-  # Listed before iql, so that with engine.jobs = 2 it starts beside iql@full (the order breaks ties).
-  eval_flights:  # every policy but IQL's, the verification regimes, the oracle re-flight
-    run: stages.eval_flights:fly_policies
-    params: [evaluate, sim, rollout, camera, perception, expert.mpc, augment, expert.altitude_band_m,
-             expert.clearance_m, verify.threshold, verify.consecutive, verify.search_per_object,
-             verify.distractor_per_object, verify.absent_per_query]
-    files: [perception.clipseg.path]  # CLIPSeg weights folder, when perception=clipseg
-    deps: [scene.ply, scene.meta, scene.field, expert.trajectories, expert.launches,
-           perception_train.weights, perception_train.config, perception_train.embeddings]
-    # Inputs it can run without, so `engine.skip` can leave policies out: each one present is flown;
-    # the hard regimes need failures.hard, the verification regimes dagger@verify.
-    optional_deps: [failures.hard, bc@plain.weights, bc@plain.config, bc@centroid.weights, bc@centroid.config,
-                    dagger@plain.weights, dagger@plain.config, dagger@centroid.weights, dagger@centroid.config,
-                    dagger@verify.weights, dagger@verify.config]
-    outs: {episodes: episodes.parquet, mcap: eval.mcap}
-
   iql:
     foreach:  # each variant keys on its own step budget only: a change to one leaves the other cached
       full: {set: {iql.mode: full}, params: [iql.steps_full]}
@@ -106,6 +90,48 @@ stages:
     params: [iql.mode, iql.expectile, iql.temperature, iql.gamma, iql.tau, iql.batch_size, iql.lr, torch_threads]
     deps: [failures.offline, dagger@centroid.weights, dagger@centroid.config]
     outs: {weights: policy.safetensors, config: policy.json, losses: losses.parquet}
+
+  # The evaluation, a stage per policy: an ablation re-flies only the policies it changed, and the
+  # BC policies' flights need not wait for DAgger and the failure stage. Listed after failures and
+  # iql, so that with engine.jobs = 2 those start first when both are ready (the order breaks ties).
+  eval_bc:
+    foreach: [plain, centroid]
+    run: stages.eval_flights:fly_policy
+    params: [evaluate.queries, evaluate.seen_per_object, evaluate.unseen_per_object, evaluate.seen_branches, sim,
+             rollout, camera, perception, expert.mpc, augment]
+    files: [perception.clipseg.path]  # CLIPSeg weights folder, when perception=clipseg
+    deps: [bc@${variant}.weights, bc@${variant}.config, scene.ply, scene.meta, scene.field, expert.trajectories,
+           expert.launches, perception_train.weights, perception_train.config, perception_train.embeddings]
+    outs: {episodes: episodes.parquet, mcap: eval.mcap}
+
+  eval_dagger:
+    foreach:
+      plain: {}
+      # + the hard regimes from the failure stage's branches (optional: `engine.skip` may leave it
+      # out), and the first flights' frames in the MCAP log
+      centroid:
+        params: [evaluate.hard_heldout_per_branch, evaluate.mcap_episodes]
+        optional_deps: [failures.hard]
+      verify: {params: [verify.threshold, verify.consecutive]}  # declared arrival ends a flight
+    run: stages.eval_flights:fly_policy
+    params: [evaluate.queries, evaluate.seen_per_object, evaluate.unseen_per_object, evaluate.seen_branches, sim,
+             rollout, camera, perception, expert.mpc, augment]
+    files: [perception.clipseg.path]
+    deps: [dagger@${variant}.weights, dagger@${variant}.config, scene.ply, scene.meta, scene.field,
+           expert.trajectories, expert.launches, perception_train.weights, perception_train.config,
+           perception_train.embeddings]
+    outs: {episodes: episodes.parquet, mcap: eval.mcap}
+
+  eval_verify:  # beyond the paper: dagger@centroid and dagger@verify on the verification regimes' starts
+    run: stages.eval_flights:fly_verification
+    params: [evaluate.queries, evaluate.unseen_per_object, sim, rollout, camera, perception, expert.mpc, augment,
+             expert.altitude_band_m, expert.clearance_m, verify.threshold, verify.consecutive,
+             verify.search_per_object, verify.distractor_per_object, verify.absent_per_query]
+    files: [perception.clipseg.path]
+    deps: [dagger@centroid.weights, dagger@centroid.config, dagger@verify.weights, dagger@verify.config,
+           scene.ply, scene.meta, scene.field, expert.trajectories, expert.launches, perception_train.weights,
+           perception_train.config, perception_train.embeddings]
+    outs: {episodes: episodes.parquet}
 
   eval_iql:  # each IQL policy's flights: an IQL ablation recomputes only the flights of what it changed
     foreach: [full, head]
@@ -118,11 +144,24 @@ stages:
     optional_deps: [failures.hard]
     outs: {episodes: episodes.parquet}
 
-  evaluate:  # one episodes table (and the MCAP log) from the two
+  eval_oracle:  # the best Table-1 policy (by seen success) again, on the oracle heatmaps
+    run: stages.eval_flights:fly_oracle
+    params: [evaluate.queries, evaluate.seen_per_object, evaluate.unseen_per_object, evaluate.seen_branches,
+             evaluate.oracle_backend, sim, rollout, camera, perception, expert.mpc, augment]
+    files: [perception.clipseg.path]
+    deps: [scene.ply, scene.meta, scene.field, expert.trajectories, expert.launches, perception_train.weights,
+           perception_train.config, perception_train.embeddings]
+    # Each Table-1 policy the run has: its flights (for the seen success) and its weights.
+    optional_deps: [eval_bc@*.episodes, eval_dagger@plain.episodes, eval_dagger@centroid.episodes,
+                    bc@plain.weights, bc@plain.config, bc@centroid.weights, bc@centroid.config,
+                    dagger@plain.weights, dagger@plain.config, dagger@centroid.weights, dagger@centroid.config]
+    outs: {episodes: episodes.parquet}
+
+  evaluate:  # one episodes table (and the MCAP log) from the evaluation's stages
     run: stages.evaluate:run
-    params: [perception.eval_backend]
-    deps: [eval_flights.episodes, eval_flights.mcap]
-    optional_deps: [eval_iql@full.episodes, eval_iql@head.episodes]
+    deps: [eval_oracle.episodes]
+    optional_deps: [eval_bc@*.episodes, eval_dagger@*.episodes, eval_dagger@centroid.mcap, eval_iql@*.episodes,
+                    eval_verify.episodes]
     outs: {episodes: episodes.parquet, mcap: eval.mcap}
 
   report:

@@ -1,11 +1,18 @@
-"""eval_flights and eval_iql@*: the paper's evaluation protocol for every policy variant, plus the
-oracle-heatmap check (the `evaluate` stage merges their episodes into one table).
+"""The evaluation's flights, a stage per policy so that an ablation re-flies only the policies it
+changed (the `evaluate` stage merges their episodes into one table):
 
-The regimes and the table's rows are `singer.learn.evaluation`'s. The best Table-1 policy is
-flown again with the privileged `similarity` heatmaps: the gap to its learned-heatmap score is
-the share of failure that perception causes. Beyond the paper, `dagger@verify` (declared
-arrival) flies the paper's seen and unseen regimes, ending a flight when it declares arrival,
-and it and `dagger@centroid` fly the verification regimes (search, distractor, absent).
+- eval_bc@* and eval_dagger@* (`fly_policy`): one policy in the paper's regimes; dagger@centroid
+  also in the hard regimes from the failure stage's branches, and its first flights keep their
+  frames for the MCAP log. Beyond the paper, `dagger@verify` (declared arrival) ends a flight
+  when it declares arrival.
+- eval_verify (`fly_verification`): dagger@centroid and dagger@verify on the verification
+  regimes' starts (search, distractor, absent).
+- eval_oracle (`fly_oracle`): the best Table-1 policy again, with the privileged `similarity`
+  heatmaps; the gap to its learned-heatmap score is the share of failure that perception causes.
+- eval_iql@* (`fly_iql`): an IQL policy on the unseen launches and the hard regimes.
+
+The regimes and the table's rows are `singer.learn.evaluation`'s. `fly_many` batches each policy
+on its own, so a policy's episodes are the same bits whichever stage flies it.
 """
 
 from __future__ import annotations
@@ -14,8 +21,8 @@ import json
 
 from dataclasses import replace
 
-from singer.learn.evaluation import (EpisodeTable, episode_jobs, verification_jobs, verification_starts,
-                                     with_reference_lengths, with_shortest_paths)
+from singer.learn.evaluation import (EpisodeTable, best_policy, episode_jobs, seen_success, verification_jobs,
+                                     verification_starts, with_reference_lengths, with_shortest_paths)
 from singer.learn.jobs import references_by_branch
 from singer.report.tables import TABLE1_POLICIES as TABLE1
 from singer.report.tables import VERIFY_POLICY as VERIFY
@@ -23,12 +30,14 @@ from singer.report.tables import VERIFY_REGIMES
 from stages.common import load_field, load_scene, world_paths, write_table
 from stages.flights import fly_many, job_base
 
+LOGGED_POLICY = "dagger@centroid"  # the policy whose first flights keep their frames for the MCAP log
 
-def _evaluation(ctx) -> dict:
+
+def _evaluation(ctx, *, hard_regimes: bool = False) -> dict:
     """What every evaluation stage shares: the training and unseen references, the unseen
-    launches (`unseen_per_object` per object), the failure stage's hard branches and the
-    regimes flown from them (none without them), the queries (`evaluate.queries`) and the
-    learned backend's name."""
+    launches (`unseen_per_object` per object), the queries (`evaluate.queries`) and the
+    learned backend's name; with `hard_regimes`, the failure stage's hard branches and the
+    regimes flown from them (none without them: an optional input)."""
     import pyarrow.parquet as pq
 
     cfg = ctx.cfg.evaluate
@@ -42,7 +51,7 @@ def _evaluation(ctx) -> dict:
         per_target.setdefault(refs["unseen"][b][0], []).append(b)
     launches = {b for bs in per_target.values() for b in bs[: int(cfg.unseen_per_object)]}
     # The hard regimes need the failure stage's branches (`engine.skip` may leave it out).
-    hard = json.loads(ctx.input("failures.hard").read_text()) if ctx.has_input("failures.hard") else []
+    hard = json.loads(ctx.input("failures.hard").read_text()) if hard_regimes and ctx.has_input("failures.hard") else []
     queries = None
     if cfg.get("queries"):
         # Only these objects; an unknown query is bad input (exit 2), not an empty table.
@@ -56,12 +65,13 @@ class _Flights:
     """The episodes table, flown policy by policy through `fly_many`."""
 
     def __init__(self, ctx, ev: dict, *, seen_per_object: int = 0, seen_branches=None, mcap_episodes: int = 0,
-                 arrival_rule=None):
+                 arrival_rule=None, hard_heldout_per_branch: int = 0):
         self.ctx, self.ev = ctx, ev
         self.seen_per_object, self.seen_branches = seen_per_object, seen_branches
         self.mcap_episodes, self.arrival_rule = mcap_episodes, arrival_rule
+        self.hard_heldout_per_branch = hard_heldout_per_branch
         self.table = EpisodeTable()
-        self.kept_images = 0  # dagger@centroid flights so far that keep their frames for the MCAP log
+        self.kept_images = 0  # flights so far that keep their frames for the MCAP log
 
     def _jobs(self, name, backend, regimes, verification=()):
         ctx, ev = self.ctx, self.ev
@@ -69,10 +79,9 @@ class _Flights:
         fields = {"arrival_rule": self.arrival_rule} if name == VERIFY else {}
         jobs = with_reference_lengths(episode_jobs(
             base, ev["refs"], self.seen_per_object, ev["launches"], ev["hard"], ctx.seed, regimes, ev["queries"],
-            int(ctx.cfg.evaluate.hard_heldout_per_branch), self.seen_branches, **fields))
+            self.hard_heldout_per_branch, self.seen_branches, **fields))
         jobs += verification_jobs(base, ev["refs"]["train"], list(verification), ctx.seed, **fields)
-        jobs = [replace(job, keep_images=self.kept_images + i < self.mcap_episodes and name == "dagger@centroid")
-                for i, job in enumerate(jobs)]
+        jobs = [replace(job, keep_images=self.kept_images + i < self.mcap_episodes) for i, job in enumerate(jobs)]
         self.kept_images += sum(job.keep_images for job in jobs)
         return jobs
 
@@ -88,84 +97,110 @@ class _Flights:
     def write(self, path) -> None:
         write_table(path, self.table.columns())
 
+    def write_log(self, path) -> None:
+        """The kept flights' poses, camera and heatmap frames and commands, for Foxglove."""
+        from singer.io.foxglove import FlightLog
 
-def _present(ctx, names) -> list[str]:
-    """The policies this run has (`engine.skip` may leave some out)."""
-    return [n for n in names if ctx.has_input(f"{n}.weights")]
+        with FlightLog(path) as log:
+            for k, (name, backend, job, res) in enumerate(self.table.logged):
+                topic = f"/eval/{name}/{job.regime}/{k}"
+                for j, t in enumerate(res["times"]):
+                    st = res["true_states"][j]
+                    log.pose(topic + "/pose", t, st[:3], st[6:10])
+                    log.image(topic + "/camera", t, res["rgb"][j])
+                    log.image(topic + "/heatmap", t, res["heatmap_turbo"][j])
+                    log.step_info(topic + "/info", t, res["executed_cmds"][j], bearing=res["centroid"][j][0],
+                                  elevation=res["centroid"][j][1], size=res["centroid"][j][2],
+                                  confidence=res["centroid"][j][3])
 
 
-def fly_policies(ctx):
-    """eval_flights: every policy but IQL's (Table 1 and the verify variant) in its regimes,
-    the verification regimes, and the best Table-1 policy again on the oracle heatmaps."""
-    from singer.io.foxglove import FlightLog
-
+def _seen_flights(ctx, ev, **options) -> _Flights:
     cfg = ctx.cfg.evaluate
-    ev = _evaluation(ctx)
-    learned = ev["learned"]
-    policies = _present(ctx, [*TABLE1, VERIFY])
-    paths = world_paths(ctx)
+    return _Flights(ctx, ev, seen_per_object=int(cfg.seen_per_object), seen_branches=cfg.get("seen_branches"), **options)
 
-    # The verification regimes' starts, and the expert's RRT* path length from each (SPL).
-    scene = load_scene(paths["ply"], paths["meta"])
-    field = load_field(paths["field"])
+
+def fly_policy(ctx):
+    """eval_bc@* / eval_dagger@*: that policy in the seen and unseen regimes (dagger@centroid
+    also in the hard regimes when the failure stage ran)."""
+    name = f"{ctx.stage.removeprefix('eval_')}@{ctx.variant}"
+    ev = _evaluation(ctx, hard_regimes=name == LOGGED_POLICY)
+    regimes = ("seen", "unseen")
+    options = {}
+    if name == LOGGED_POLICY:
+        regimes += ev["hard_regimes"]
+        options = {"mcap_episodes": int(ctx.cfg.evaluate.mcap_episodes),
+                   "hard_heldout_per_branch": int(ctx.cfg.evaluate.hard_heldout_per_branch)}
+    if name == VERIFY:
+        options = {"arrival_rule": (float(ctx.cfg.verify.threshold), int(ctx.cfg.verify.consecutive))}
+    flights_out = _seen_flights(ctx, ev, **options)
+    flights_out.fly([(name, ev["learned"], regimes, ())], f"evaluate {name} ({ev['learned']})")
+    flights_out.write(ctx.output("episodes"))
+    flights_out.write_log(ctx.output("mcap"))
+    ctx.summary.update(episodes=len(flights_out.table), policy=name,
+                       seen_success=flights_out.table.seen_success([name])[name])
+
+
+def fly_verification(ctx):
+    """eval_verify: dagger@centroid and dagger@verify on the same starts in the verification
+    regimes, each start with the expert's RRT* path length from it (for SPL)."""
     from singer.sim.camera import Camera
 
+    ev = _evaluation(ctx)
+    paths = world_paths(ctx)
+    scene = load_scene(paths["ply"], paths["meta"])
+    field = load_field(paths["field"])
     refs = ev["refs"]
     first_branch: dict[int, int] = {}
     for b, (tid, _, _) in sorted(refs["train"].items()):
         first_branch.setdefault(tid, b)
     band, clearance = [float(x) for x in ctx.cfg.expert.altitude_band_m], float(ctx.cfg.expert.clearance_m)
     v = ctx.cfg.verify
-    entries = []
-    if VERIFY in policies:  # the verification regimes compare dagger@verify with dagger@centroid
-        camera = Camera.scaled(int(ctx.cfg.camera.width), int(ctx.cfg.camera.height))
-        entries = verification_starts(scene, field, camera, first_branch, ev["queries"], seed=ctx.seed,
-                                      search_per_object=int(v.search_per_object),
-                                      distractor_per_object=int(v.distractor_per_object),
-                                      absent_per_query=int(v.absent_per_query), altitude_band=band, clearance=clearance)
+    camera = Camera.scaled(int(ctx.cfg.camera.width), int(ctx.cfg.camera.height))
+    entries = verification_starts(scene, field, camera, first_branch, ev["queries"], seed=ctx.seed,
+                                  search_per_object=int(v.search_per_object),
+                                  distractor_per_object=int(v.distractor_per_object),
+                                  absent_per_query=int(v.absent_per_query), altitude_band=band, clearance=clearance)
     entries = with_shortest_paths(entries, field, first_branch, refs["train"], ctx.seed, band, clearance)
-    flights_out = _Flights(ctx, ev, seen_per_object=int(cfg.seen_per_object), seen_branches=cfg.get("seen_branches"),
-                           mcap_episodes=int(cfg.mcap_episodes), arrival_rule=(float(v.threshold), int(v.consecutive)))
-
-    flights = [(name, learned, ("seen", "unseen", *ev["hard_regimes"]) if name == "dagger@centroid"
-                else ("seen", "unseen"), ()) for name in TABLE1 if name in policies]
-    flights += [(VERIFY, learned, ("seen", "unseen"), ())] if VERIFY in policies else []
+    flights_out = _Flights(ctx, ev, arrival_rule=(float(v.threshold), int(v.consecutive)))
     if entries:
-        # The verification regimes, on the same starts.
-        flights += [(name, learned, (), entries) for name in ("dagger@centroid", VERIFY) if name in policies]
-    if flights:
-        flights_out.fly(flights, f"evaluate {', '.join(dict.fromkeys(f[0] for f in flights))} ({learned})")
-    # The best Table-1 policy on seen flights, again with the oracle heatmaps.
-    table1 = [n for n in TABLE1 if n in policies]
-    success = flights_out.table.seen_success(table1)
-    best = max(table1, key=lambda n: (success[n], TABLE1.index(n))) if table1 else None
-    oracle = str(cfg.oracle_backend)
+        flights_out.fly([(name, ev["learned"], (), entries) for name in (LOGGED_POLICY, VERIFY)],
+                        f"evaluate {LOGGED_POLICY}, {VERIFY} ({ev['learned']}, verification regimes)")
+    flights_out.write(ctx.output("episodes"))
+    ctx.summary.update(episodes=len(flights_out.table),
+                       verification_starts={r: sum(e["regime"] == r for e in entries) for r in VERIFY_REGIMES})
+
+
+def fly_oracle(ctx):
+    """eval_oracle: the best Table-1 policy (seen success over its eval stage's flights) in the
+    seen and unseen regimes again, with `evaluate.oracle_backend`'s heatmaps (no flights when
+    that is the learned backend, or no Table-1 policy is in the run)."""
+    import pyarrow.parquet as pq
+
+    ev = _evaluation(ctx)
+    learned, oracle = ev["learned"], str(ctx.cfg.evaluate.oracle_backend)
+    policy, regime, success = [], [], []
+    table1 = [n for n in TABLE1 if ctx.has_input(f"eval_{n}.episodes")]
+    for name in table1:
+        flown = pq.read_table(ctx.input(f"eval_{name}.episodes"), columns=["policy", "regime", "success"])
+        policy += flown.column("policy").to_pylist()
+        regime += flown.column("regime").to_pylist()
+        success += flown.column("success").to_pylist()
+    rates = seen_success(policy, regime, success, table1)
+    best = best_policy(rates, table1)
+    flights_out = _seen_flights(ctx, ev)
     if best is not None and oracle != learned:
         flights_out.fly([(best, oracle, ("seen", "unseen"), ())], f"evaluate {best} ({oracle})")
-
     flights_out.write(ctx.output("episodes"))
-    with FlightLog(ctx.output("mcap")) as log:
-        for k, (name, backend, job, res) in enumerate(flights_out.table.logged):
-            topic = f"/eval/{name}/{job.regime}/{k}"
-            for j, t in enumerate(res["times"]):
-                st = res["true_states"][j]
-                log.pose(topic + "/pose", t, st[:3], st[6:10])
-                log.image(topic + "/camera", t, res["rgb"][j])
-                log.image(topic + "/heatmap", t, res["heatmap_turbo"][j])
-                log.step_info(topic + "/info", t, res["executed_cmds"][j], bearing=res["centroid"][j][0],
-                              elevation=res["centroid"][j][1], size=res["centroid"][j][2],
-                              confidence=res["centroid"][j][3])
-    ctx.summary.update(episodes=len(flights_out.table), policies=policies, best_policy=best, seen_success=success,
-                       verification_starts={r: sum(e["regime"] == r for e in entries) for r in VERIFY_REGIMES})
+    ctx.summary.update(episodes=len(flights_out.table), best_policy=best, seen_success=rates)
 
 
 def fly_iql(ctx):
     """eval_iql@full / eval_iql@head: that IQL policy on the unseen launches and the hard
     regimes. A stage per policy, so an IQL ablation recomputes only the flights of the
     policy it changed, and the rest of the evaluation does not wait for IQL's training."""
-    ev = _evaluation(ctx)
+    ev = _evaluation(ctx, hard_regimes=True)
     name = f"iql@{ctx.variant}"
-    flights_out = _Flights(ctx, ev)
+    flights_out = _Flights(ctx, ev, hard_heldout_per_branch=int(ctx.cfg.evaluate.hard_heldout_per_branch))
     flights_out.fly([(name, ev["learned"], ("unseen", *ev["hard_regimes"]), ())], f"evaluate {name} ({ev['learned']})")
     flights_out.write(ctx.output("episodes"))
     ctx.summary.update(episodes=len(flights_out.table), policy=name)

@@ -87,8 +87,10 @@ def test_every_stage_runs_and_writes_its_artifacts(tiny_run):
     project, results = tiny_run
     names = [r["stage"] for r in results]
     for stage in ("scene", "expert", "augment", "perception_train", "heatmaps", "bc@plain", "bc@centroid",
-                  "dagger@plain", "dagger@centroid", "failures", "iql@full", "iql@head", "eval_flights",
-                  "eval_iql@full", "eval_iql@head", "evaluate", "report", "search", "bc@verify", "dagger@verify"):
+                  "dagger@plain", "dagger@centroid", "failures", "iql@full", "iql@head", "eval_bc@plain",
+                  "eval_bc@centroid", "eval_dagger@plain", "eval_dagger@centroid", "eval_dagger@verify", "eval_verify",
+                  "eval_oracle", "eval_iql@full", "eval_iql@head", "evaluate", "report", "search", "bc@verify",
+                  "dagger@verify"):
         assert stage in names
     assert [r["stage"] for r in results if r["status"] != "ran"] == []
     shown = json.loads(singer(project, "show", "evaluate", "--json").stdout)
@@ -199,7 +201,8 @@ def test_changing_bc_epochs_reruns_only_bc_and_what_depends_on_it(tiny_run):
     change = ("profile=tiny", f"bc.epochs={epochs + 1}")
     plan = {r["stage"]: r for r in json.loads(singer(project, "run", "--dry-run", *change, "--json").stdout)}
     rerun = {"bc@plain", "bc@centroid", "bc@verify", "dagger@plain", "dagger@centroid", "dagger@verify", "failures",
-             "iql@full", "iql@head", "eval_flights", "eval_iql@full", "eval_iql@head", "evaluate", "report"}
+             "iql@full", "iql@head", "eval_bc@plain", "eval_bc@centroid", "eval_dagger@plain", "eval_dagger@centroid",
+             "eval_dagger@verify", "eval_verify", "eval_oracle", "eval_iql@full", "eval_iql@head", "evaluate", "report"}
     assert {s for s, r in plan.items() if r["status"] == "would-run"} == rerun
     assert any("bc.epochs" in reason for reason in plan["bc@plain"]["reasons"]), plan["bc@plain"]["reasons"]
     statuses = {r["stage"]: r["status"] for r in json.loads(singer(project, "run", "bc@plain", *change, "--json").stdout)}
@@ -229,18 +232,36 @@ def test_verify_values_rerun_only_the_stages_that_read_them(tiny_run):
         rows = json.loads(singer(project, "run", "--dry-run", "profile=tiny", *overrides, "--json").stdout)
         return {r["stage"] for r in rows if r["status"] == "would-run"}
 
-    assert would_run("verify.search_per_object=2") == {"eval_flights", "evaluate", "report"}
-    assert would_run("verify.absent_demos_per_query=1") == {"search", "bc@verify", "dagger@verify", "eval_flights",
-                                                            "evaluate", "report"}
+    assert would_run("verify.search_per_object=2") == {"eval_verify", "evaluate", "report"}
+    assert would_run("verify.absent_demos_per_query=1") == {"search", "bc@verify", "dagger@verify", "eval_dagger@verify",
+                                                            "eval_verify", "evaluate", "report"}
 
 
 def test_an_iql_budget_change_reruns_only_that_policy_and_its_flights(tiny_run):
     """Each IQL policy is flown by a stage of its own (eval_iql@full / @head): an IQL ablation
-    leaves every other policy's flights cached (eval_flights), and only evaluate merges again."""
+    leaves every other policy's flights cached (eval_bc@*, eval_dagger@*...), and only evaluate
+    merges again."""
     project, _ = tiny_run
     rows = json.loads(singer(project, "run", "--dry-run", "profile=tiny", "iql.steps_full=1234", "--json").stdout)
     assert {r["stage"] for r in rows if r["status"] == "would-run"} == {"iql@full", "eval_iql@full", "evaluate",
                                                                            "report"}
+
+
+def test_a_dagger_or_failure_change_leaves_the_other_policies_flights_cached(tiny_run):
+    """The evaluation flies a stage per policy: a DAgger ablation re-flies DAgger's policies (and
+    what reads them), never the BC policies; a failure-stage change only dagger@centroid's hard
+    regimes, IQL's flights and the oracle re-flight that reads every Table-1 score."""
+    project, _ = tiny_run
+
+    def would_run(*overrides):
+        rows = json.loads(singer(project, "run", "--dry-run", "profile=tiny", *overrides, "--json").stdout)
+        return {r["stage"] for r in rows if r["status"] == "would-run"}
+
+    dagger = would_run("dagger.lr=3.0e-4")
+    assert {"eval_dagger@plain", "eval_dagger@centroid", "eval_oracle", "evaluate"} <= dagger
+    assert not {"eval_bc@plain", "eval_bc@centroid", "bc@plain", "bc@centroid"} & dagger
+    assert would_run("failures.max_hard=3") == {"failures", "iql@full", "iql@head", "eval_dagger@centroid",
+                                                "eval_iql@full", "eval_iql@head", "eval_oracle", "evaluate", "report"}
 
 
 def test_a_two_seed_study_runs_end_to_end(tiny_run):
@@ -282,9 +303,13 @@ def test_leaving_stages_out_reruns_only_the_evaluation_and_report_without_them(t
     skip = "engine.skip=[search,failures,dagger@plain]"
     rows = json.loads(singer(project, "run", "profile=tiny", skip, "--json").stdout)
     statuses = {r["stage"]: r["status"] for r in rows}
-    assert {s for s, v in statuses.items() if v == "ran"} == {"eval_flights", "evaluate", "report"}
+    # dagger@centroid's flights lose their hard regimes, and the oracle its dagger@plain candidate:
+    # the BC policies' flights stay cached.
+    assert {s for s, v in statuses.items() if v == "ran"} == {"eval_dagger@centroid", "eval_oracle", "evaluate",
+                                                                "report"}
+    assert statuses["eval_bc@plain"] == statuses["eval_bc@centroid"] == "cached"
     assert not {"search", "bc@verify", "dagger@verify", "dagger@plain", "failures", "iql@full", "iql@head",
-                "eval_iql@full", "eval_iql@head"} & set(statuses)
+                "eval_iql@full", "eval_iql@head", "eval_dagger@plain", "eval_dagger@verify", "eval_verify"} & set(statuses)
     exported = project / "episodes-skip.parquet"
     singer(project, "export", "profile=tiny", skip, "evaluate.episodes", str(exported))
     flown = pq.read_table(exported, columns=["policy", "regime"]).to_pylist()

@@ -5,7 +5,7 @@
 # budgets. Left out: the verify variant and the pre-centroid variants (not part of the question).
 # Cost on 2 cores: about 20 min of IQL per paper-budget member (100K steps of three 256-256 MLPs and the
 # head at batch 256). Only the IQL policies' flights (eval_iql@full / @head, under a minute) differ between
-# the two budgets of a seed: the other policies' flights (eval_flights, about 5 min) are shared.
+# the two budgets of a seed: the other policies' flights (eval_bc@*, eval_dagger@*, eval_oracle: about 5 min) are shared.
 common: ["engine.skip=[search,bc@plain]"]
 members:
   small_s0: [seed=0, iql.steps_full=3000, iql.steps_head=1000]

@@ -153,6 +153,23 @@ def with_reference_lengths(jobs: list[PolicyJob]) -> list[PolicyJob]:
     return [replace(job, extra={"shortest_path_m": path_length(np.asarray(job.ref_x)[:, :3])}) for job in jobs]
 
 
+def seen_success(policies, regimes, successes, names) -> dict[str, float]:
+    """Success rate on the seen regime of each policy in `names`, from an episodes table's
+    policy, regime and success columns (0 for a policy with no seen rows)."""
+    out = {}
+    for name in names:
+        flown = [s for p, r, s in zip(policies, regimes, successes) if p == name and r == "seen"]
+        out[name] = float(np.mean(flown)) if flown else 0.0
+    return out
+
+
+def best_policy(success: dict[str, float], names) -> str | None:
+    """The policy of `names` with the highest seen success (a tie goes to the one later in
+    `names`); None when `names` is empty."""
+    names = list(names)
+    return max(names, key=lambda n: (success[n], names.index(n))) if names else None
+
+
 class EpisodeTable:
     """The episodes table's rows (`EPISODE_COLUMNS`), appended policy by policy; the flights
     that kept their frames are collected in `logged` for the flight log."""
@@ -190,12 +207,7 @@ class EpisodeTable:
 
     def seen_success(self, names) -> dict[str, float]:
         """Success rate on the seen regime of each policy in `names` (0 for one with no seen rows)."""
-        rows = self.rows
-        out = {}
-        for name in names:
-            flown = [s for p, r, s in zip(rows["policy"], rows["regime"], rows["success"]) if p == name and r == "seen"]
-            out[name] = float(np.mean(flown)) if flown else 0.0
-        return out
+        return seen_success(self.rows["policy"], self.rows["regime"], self.rows["success"], names)
 
     def columns(self) -> dict:
         """The rows as Arrow-ready columns (float32 distances and trajectories)."""

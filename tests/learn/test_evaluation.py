@@ -3,7 +3,8 @@ but none of the selection's identities), and the episodes table's rows."""
 
 import numpy as np
 
-from singer.learn.evaluation import EPISODE_COLUMNS, EpisodeTable, episode_jobs, with_reference_lengths
+from singer.learn.evaluation import (EPISODE_COLUMNS, EpisodeTable, best_policy, episode_jobs, seen_success,
+                                     with_reference_lengths)
 from singer.learn.jobs import PerceptionPaths, PolicyPaths, WorldPaths, start_state
 
 
@@ -76,3 +77,14 @@ def test_the_episode_table_has_a_row_per_flight_and_the_seen_success_per_policy(
     assert columns.schema.field("traj_pos_m").type == pa.list_(pa.float32())
     assert columns.column("traj_pos_m")[0].as_py() == [1.0] * 9
     assert table.logged == []  # no job kept its frames
+
+
+def test_the_best_policy_is_the_highest_seen_success_and_a_tie_goes_to_the_later_one():
+    policies = ["bc@plain", "bc@plain", "dagger@plain", "dagger@plain", "bc@centroid"]
+    regimes = ["seen", "unseen", "seen", "seen", "unseen"]
+    success = [True, True, True, False, True]
+    rates = seen_success(policies, regimes, success, ["bc@plain", "dagger@plain", "bc@centroid"])
+    assert rates == {"bc@plain": 1.0, "dagger@plain": 0.5, "bc@centroid": 0.0}  # unseen rows do not count
+    assert best_policy(rates, ["bc@plain", "dagger@plain", "bc@centroid"]) == "bc@plain"
+    assert best_policy({"a": 0.5, "b": 0.5, "c": 0.25}, ["a", "b", "c"]) == "b"
+    assert best_policy({}, []) is None

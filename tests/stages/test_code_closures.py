@@ -48,7 +48,8 @@ def test_an_edit_makes_exactly_the_stages_whose_closure_holds_the_file_stale(cop
 
 def test_the_rollout_glue_is_in_the_closure_of_every_stage_that_flies_a_policy(copy):
     closures = {name: m["closure"] for name, m in _materials(copy).items()}
-    for name in ("dagger@plain", "dagger@centroid", "failures", "eval_flights", "eval_iql@full", "eval_iql@head"):
+    for name in ("dagger@plain", "dagger@centroid", "failures", "eval_bc@plain", "eval_dagger@centroid", "eval_verify",
+                 "eval_oracle", "eval_iql@full", "eval_iql@head"):
         assert "singer/learn/jobs.py" in closures[name], name
     assert "singer/learn/jobs.py" not in closures["scene"]
     for name, files in closures.items():

@@ -4,7 +4,7 @@ and the bytes: list columns keep Arrow's child name through the Parquet round tr
 import pyarrow as pa
 import pyarrow.parquet as pq
 
-from stages.evaluate import merged_episodes
+from stages.evaluate import PARTS, merged_episodes
 
 
 def _episodes(rows):
@@ -12,20 +12,22 @@ def _episodes(rows):
                      "perception": [r[2] for r in rows], "episode": list(range(len(rows)))})
 
 
-def test_the_merged_table_puts_iql_after_the_table1_rows_and_before_the_rest():
-    main = _episodes([("bc@plain", "seen", "learned"), ("dagger@centroid", "hard", "learned"),
-                      ("dagger@verify", "seen", "learned"), ("dagger@centroid", "search", "learned"),
-                      ("dagger@centroid", "seen", "similarity")])
+def test_the_parts_come_in_the_paper_tables_order():
+    assert PARTS == ("eval_bc@plain", "eval_dagger@plain", "eval_bc@centroid", "eval_dagger@centroid",
+                     "eval_iql@full", "eval_iql@head", "eval_dagger@verify", "eval_verify", "eval_oracle")
+
+
+def test_the_merged_table_keeps_the_parts_in_order_and_drops_empty_ones():
+    bc = _episodes([("bc@plain", "seen", "learned")])
+    dagger = _episodes([("dagger@centroid", "seen", "learned"), ("dagger@centroid", "hard", "learned")])
     full = _episodes([("iql@full", "unseen", "learned")])
-    head = _episodes([("iql@head", "hard", "learned")])
-    merged = merged_episodes(main, [full, head], "learned")
-    assert merged.column("policy").to_pylist() == ["bc@plain", "dagger@centroid", "iql@full", "iql@head",
-                                                   "dagger@verify", "dagger@centroid", "dagger@centroid"]
-    assert merged.column("regime").to_pylist()[-2:] == ["search", "seen"]
+    oracle = _episodes([("dagger@centroid", "seen", "similarity")])
+    merged = merged_episodes([bc, dagger, full, dagger.slice(0, 0), oracle])
+    assert merged.column("policy").to_pylist() == ["bc@plain", "dagger@centroid", "dagger@centroid", "iql@full",
+                                                   "dagger@centroid"]
     assert merged.column("perception").to_pylist()[-1] == "similarity"
-    # Without IQL (left out) the table is eval_flights' own; empty parts leave no trace.
-    assert merged_episodes(main, [], "learned").equals(main)
-    assert merged_episodes(main.slice(0, 0), [full], "learned").column("policy").to_pylist() == ["iql@full"]
+    assert merged_episodes([bc]).equals(bc)
+    assert merged_episodes([bc.slice(0, 0)]).num_rows == 0  # nothing flown: an empty table, not an error
 
 
 def test_a_parquet_round_trip_merges_to_the_bytes_written_at_once(tmp_path):
@@ -37,6 +39,6 @@ def test_a_parquet_round_trip_merges_to_the_bytes_written_at_once(tmp_path):
     pq.write_table(whole.slice(1), tmp_path / "iql.parquet")
     main, iql = pq.read_table(tmp_path / "main.parquet"), pq.read_table(tmp_path / "iql.parquet")
     assert main.schema.field("traj_pos_m").type.value_field.name == "element"  # what the round trip does
-    merged = merged_episodes(main, [iql], "learned")
+    merged = merged_episodes([main, iql])
     pq.write_table(merged, tmp_path / "merged.parquet", compression="zstd")
     assert (tmp_path / "merged.parquet").read_bytes() == (tmp_path / "whole.parquet").read_bytes()
