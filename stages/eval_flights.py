@@ -30,7 +30,9 @@ from singer.report.tables import VERIFY_REGIMES
 from stages.common import load_field, load_scene, world_paths, write_table
 from stages.flights import fly_many, job_base
 
-LOGGED_POLICY = "dagger@centroid"  # the policy whose first flights keep their frames for the MCAP log
+# The paper's final policy: flown on the failure stage's hard branches (its own failures), its
+# first flights keep their frames for the MCAP log, and dagger@verify is compared with it.
+FINAL_POLICY = "dagger@centroid"
 
 
 def _evaluation(ctx, *, hard_regimes: bool = False) -> dict:
@@ -123,10 +125,10 @@ def fly_policy(ctx):
     """eval_bc@* / eval_dagger@*: that policy in the seen and unseen regimes (dagger@centroid
     also in the hard regimes when the failure stage ran)."""
     name = f"{ctx.stage.removeprefix('eval_')}@{ctx.variant}"
-    ev = _evaluation(ctx, hard_regimes=name == LOGGED_POLICY)
+    ev = _evaluation(ctx, hard_regimes=name == FINAL_POLICY)
     regimes = ("seen", "unseen")
     options = {}
-    if name == LOGGED_POLICY:
+    if name == FINAL_POLICY:
         regimes += ev["hard_regimes"]
         options = {"mcap_episodes": int(ctx.cfg.evaluate.mcap_episodes),
                    "hard_heldout_per_branch": int(ctx.cfg.evaluate.hard_heldout_per_branch)}
@@ -163,8 +165,8 @@ def fly_verification(ctx):
     entries = with_shortest_paths(entries, field, first_branch, refs["train"], ctx.seed, band, clearance)
     flights_out = _Flights(ctx, ev, arrival_rule=(float(v.threshold), int(v.consecutive)))
     if entries:
-        flights_out.fly([(name, ev["learned"], (), entries) for name in (LOGGED_POLICY, VERIFY)],
-                        f"evaluate {LOGGED_POLICY}, {VERIFY} ({ev['learned']}, verification regimes)")
+        flights_out.fly([(name, ev["learned"], (), entries) for name in (FINAL_POLICY, VERIFY)],
+                        f"evaluate {FINAL_POLICY}, {VERIFY} ({ev['learned']}, verification regimes)")
     flights_out.write(ctx.output("episodes"))
     ctx.summary.update(episodes=len(flights_out.table),
                        verification_starts={r: sum(e["regime"] == r for e in entries) for r in VERIFY_REGIMES})
