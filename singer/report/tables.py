@@ -42,6 +42,8 @@ POLICY_LABELS = {
 # z for a two-sided 95% interval.
 Z95 = 1.959963984540054
 
+# The columns the tables read from each input; for the episodes, a subset of what the evaluation
+# writes (`singer.learn.evaluation.EPISODE_COLUMNS`), so a table with extra columns loads too.
 EPISODE_COLUMNS = (
     "policy", "regime", "perception", "query", "outcome", "success", "collision",
     "final_distance_m",
