@@ -102,7 +102,7 @@ stages:
     files: [perception.clipseg.path]  # CLIPSeg weights folder, when perception=clipseg
     deps: [bc@${variant}.weights, bc@${variant}.config, scene.ply, scene.meta, scene.field, expert.trajectories,
            expert.launches, perception_train.weights, perception_train.config, perception_train.embeddings]
-    outs: {episodes: episodes.parquet, mcap: eval.mcap}
+    outs: {episodes: episodes.parquet}
 
   eval_dagger:
     foreach:
@@ -112,6 +112,7 @@ stages:
       centroid:
         params: [evaluate.hard_heldout_per_branch, evaluate.mcap_episodes]
         optional_deps: [failures.hard]
+        outs: {mcap: eval.mcap}
       verify: {params: [verify.threshold, verify.consecutive]}  # declared arrival ends a flight
     run: stages.eval_flights:fly_policy
     params: [evaluate.queries, evaluate.seen_per_object, evaluate.unseen_per_object, evaluate.seen_branches, sim,
@@ -120,7 +121,7 @@ stages:
     deps: [dagger@${variant}.weights, dagger@${variant}.config, scene.ply, scene.meta, scene.field,
            expert.trajectories, expert.launches, perception_train.weights, perception_train.config,
            perception_train.embeddings]
-    outs: {episodes: episodes.parquet, mcap: eval.mcap}
+    outs: {episodes: episodes.parquet}
 
   eval_verify:  # beyond the paper: dagger@centroid and dagger@verify on the verification regimes' starts
     run: stages.eval_flights:fly_verification

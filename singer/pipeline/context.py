@@ -163,6 +163,10 @@ class StageContext:
             self._store.materialize(self._inputs[resolved], path)
         return path
 
+    def has_output(self, name: str) -> bool:
+        """Whether this stage (variant) declares output `name`: a variant may add outputs of its own."""
+        return name in self._spec.outs
+
     def output(self, name: str) -> Path:
         if name not in self._spec.outs:
             raise PipelineError(

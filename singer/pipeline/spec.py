@@ -19,9 +19,10 @@ Shape (keys other than these are an error, so a typo never silently disables som
         foreach:                    # optional variants: name -> {dotted.key: value} overrides
           small: {model.width: 8}   #   (Hydra override semantics: `+key` adds, groups work)
           big:                      #   or {set: overrides, deps: [...], params: [...],
-            set: {model.width: 64}  #   optional_deps: [...]}: deps and params this variant
-            deps: [extra.data]      #   alone adds to the stage's (an ablation that needs one
-            params: [extra]         #   more input keeps the other variants' keys as they were)
+            set: {model.width: 64}  #   optional_deps: [...], outs: {...}}: deps, params and
+            deps: [extra.data]      #   outputs this variant alone adds to the stage's (an
+            params: [extra]         #   ablation that needs one more input keeps the other
+            outs: {log: run.log}    #   variants' keys as they were)
         desc: free text             # optional
         publish: reports/latest     # optional: after every run that includes the stage, ran
                                     # or cached, copy its outputs into this project folder
@@ -263,18 +264,7 @@ def load_spec(project: Path, check_imports: bool = True) -> PipelineSpec:
         both = sorted(set(deps) & set(optional_deps))
         if both:
             raise _fail(base, f"{', '.join(both)} listed in both `deps` and `optional_deps`")
-        outs = body.get("outs") or {}
-        if not isinstance(outs, dict) or not all(isinstance(k, str) and isinstance(v, str) for k, v in outs.items()):
-            raise _fail(base, f"`outs` must map output names to file names, got {outs!r}")
-        files_seen: dict[str, str] = {}
-        for out_name, file_name in outs.items():
-            if not re.match(r"^[A-Za-z_][\w\-]*$", out_name):
-                raise _fail(base, f"output name '{out_name}' must match [A-Za-z_][A-Za-z0-9_-]*")
-            if not file_name or "/" in file_name or file_name in (".", ".."):
-                raise _fail(base, f"output '{out_name}': file name '{file_name}' must be a plain file name")
-            if file_name in files_seen:
-                raise _fail(base, f"outputs '{files_seen[file_name]}' and '{out_name}' have one file name '{file_name}'")
-            files_seen[file_name] = out_name
+        outs = _outs(base, body.get("outs"))
         foreach = body.get("foreach")
         variants: dict[str, dict] | None = None
         if foreach is not None:
@@ -286,12 +276,13 @@ def load_spec(project: Path, check_imports: bool = True) -> PipelineSpec:
             variant_deps: dict[str, list[str]] = {}
             variant_params: dict[str, list[str]] = {}
             variant_optional: dict[str, list[str]] = {}
+            variant_outs: dict[str, dict[str, str]] = {}
             for variant, overrides in foreach.items():
                 if not isinstance(variant, str) or not re.match(r"^[A-Za-z0-9_\-]+$", variant):
                     raise _fail(base, f"variant name {variant!r} must match [A-Za-z0-9_-]+")
                 if overrides is None:
                     overrides = {}
-                extras = {"deps", "params", "optional_deps"}
+                extras = {"deps", "params", "optional_deps", "outs"}
                 if isinstance(overrides, dict) and overrides and set(overrides) <= {"set", *extras} and (
                         extras & set(overrides) or isinstance(overrides.get("set"), dict)):
                     for key, what in (("deps", "'stage.output'"), ("params", "dotted config"),
@@ -302,6 +293,12 @@ def load_spec(project: Path, check_imports: bool = True) -> PipelineSpec:
                     variant_deps[variant] = list(overrides.get("deps") or [])
                     variant_params[variant] = list(overrides.get("params") or [])
                     variant_optional[variant] = list(overrides.get("optional_deps") or [])
+                    own_outs = _outs(f"{base}@{variant}", overrides.get("outs"))
+                    clash = sorted(set(own_outs) & set(outs))
+                    if clash:
+                        raise _fail(f"{base}@{variant}", f"output(s) {', '.join(clash)} already in the stage's `outs`")
+                    variant_outs[variant] = own_outs
+                    _outs(f"{base}@{variant}", {**outs, **own_outs})  # one file name per output, all told
                     both = sorted(set(deps + variant_deps[variant]) & set(optional_deps + variant_optional[variant]))
                     if both:
                         raise _fail(f"{base}@{variant}", f"{', '.join(both)} listed in both `deps` and `optional_deps`")
@@ -330,7 +327,8 @@ def load_spec(project: Path, check_imports: bool = True) -> PipelineSpec:
                                  outs=outs, variants=variants, desc=desc,
                                  publish=publish, variant_deps=variant_deps if variants is not None else {},
                                  variant_params=variant_params if variants is not None else {},
-                                 variant_optional=variant_optional if variants is not None else {})
+                                 variant_optional=variant_optional if variants is not None else {},
+                                 variant_outs=variant_outs if variants is not None else {})
 
     # Pass 2: expand variants, resolve deps.
     bases: dict[str, list[str]] = {}
@@ -365,7 +363,7 @@ def load_spec(project: Path, check_imports: bool = True) -> PipelineSpec:
                 files=d["files"],
                 deps=resolved,
                 dep_templates=templates,
-                outs=dict(d["outs"]),
+                outs={**d["outs"], **(d["variant_outs"].get(variant, {}) if variant else {})},
                 overrides=dict(d["variants"][variant]) if variant else {},
                 desc=d["desc"],
                 publish=d["publish"],
@@ -384,19 +382,47 @@ def _expand_dep(stage: str, dep: str, definitions: dict, bases: dict) -> list[st
     if base not in definitions:
         raise _fail(stage, f"dep '{dep}': unknown stage '{base}'")
     target = definitions[base]
-    if out not in target["outs"]:
-        raise _fail(stage, f"dep '{dep}': stage '{base}' has no output '{out}' (outputs: {', '.join(target['outs']) or 'none'})")
     if target["variants"] is None:
+        if out not in target["outs"]:
+            raise _fail(stage, f"dep '{dep}': stage '{base}' has no output '{out}' "
+                               f"(outputs: {', '.join(target['outs']) or 'none'})")
         if variant is not None:
             raise _fail(stage, f"dep '{dep}': stage '{base}' has no variants")
         return [f"{base}.{out}"]
     if variant is None:
+        if out not in target["outs"] and not any(out in o for o in target["variant_outs"].values()):
+            raise _fail(stage, f"dep '{dep}': stage '{base}' has no output '{out}' "
+                               f"(outputs: {', '.join(target['outs']) or 'none'})")
         raise _fail(stage, f"dep '{dep}': stage '{base}' has variants; name one ({', '.join(bases[base])}) or use '{base}@*.{out}'")
     if variant == "*":
+        lacking = [v for v in target["variants"] if out not in target["outs"] and out not in target["variant_outs"].get(v, {})]
+        if lacking:
+            raise _fail(stage, f"dep '{dep}': stage '{base}' has no output '{out}' in variant(s) {', '.join(lacking)} "
+                               f"(outputs of every variant: {', '.join(target['outs']) or 'none'})")
         return [f"{name}.{out}" for name in bases[base]]
     if variant not in target["variants"]:
         raise _fail(stage, f"dep '{dep}': stage '{base}' has no variant '{variant}' (variants: {', '.join(target['variants'])})")
+    own = {**target["outs"], **target["variant_outs"].get(variant, {})}
+    if out not in own:
+        raise _fail(stage, f"dep '{dep}': stage '{base}@{variant}' has no output '{out}' (outputs: {', '.join(own) or 'none'})")
     return [f"{base}@{variant}.{out}"]
+
+
+def _outs(where: str, outs) -> dict[str, str]:
+    """`outs:` checked: output names to plain, distinct file names."""
+    outs = outs or {}
+    if not isinstance(outs, dict) or not all(isinstance(k, str) and isinstance(v, str) for k, v in outs.items()):
+        raise _fail(where, f"`outs` must map output names to file names, got {outs!r}")
+    files_seen: dict[str, str] = {}
+    for out_name, file_name in outs.items():
+        if not re.match(r"^[A-Za-z_][\w\-]*$", out_name):
+            raise _fail(where, f"output name '{out_name}' must match [A-Za-z_][A-Za-z0-9_-]*")
+        if not file_name or "/" in file_name or file_name in (".", ".."):
+            raise _fail(where, f"output '{out_name}': file name '{file_name}' must be a plain file name")
+        if file_name in files_seen:
+            raise _fail(where, f"outputs '{files_seen[file_name]}' and '{out_name}' have one file name '{file_name}'")
+        files_seen[file_name] = out_name
+    return dict(outs)
 
 
 def _topological_order(stages: dict[str, Stage]) -> list[str]:

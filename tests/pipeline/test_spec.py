@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import re
+
 import pytest
 
 from singer.pipeline.engine import Project
@@ -149,3 +151,54 @@ def test_a_variant_may_add_params_of_its_own(toy, run_statuses):
     run_statuses(toy, "train@small", "train@large")
     again = run_statuses(toy, "train@small", "train@large", "evaluate.threshold=0.9")
     assert again["train@large"] == "ran" and again["train@small"] == "cached"
+
+
+def _large_with_a_log(toy, outs="{log: train.log}"):
+    text = (toy / "pipeline.yaml").read_text().replace(
+        "      large: {model.width: 64}\n", f"      large:\n        set: {{model.width: 64}}\n        outs: {outs}\n")
+    (toy / "pipeline.yaml").write_text(text)
+
+
+def test_a_variant_may_add_outputs_of_its_own(toy, run_statuses):
+    """Only the variant that declares the output writes it; the other variant stays cached, and
+    a dep may name the output on the variant that has it."""
+    from singer.pipeline.engine import run_pipeline
+
+    run_statuses(toy, "train@small", "train@large")
+    _large_with_a_log(toy)
+    text = (toy / "pipeline.yaml").read_text() + (
+        "  logged:\n    run: stages.toy:compare\n    deps: [train@large.log]\n    outs: {table: logged.json}\n")
+    (toy / "pipeline.yaml").write_text(text)
+    spec = Project(toy).spec
+    assert spec.stages["train@large"].outs == {"weights": "weights.json", "log": "train.log"}
+    assert spec.stages["train@small"].outs == {"weights": "weights.json"}
+    assert spec.stages["logged"].deps == ["train@large.log"]
+    results = {r.stage: r for r in run_pipeline(toy, ["train@small", "train@large"])}
+    assert results["train@small"].status == "cached" and results["train@large"].status == "ran"
+    assert set(results["train@small"].outputs) == {"weights"}
+    assert set(results["train@large"].outputs) == {"weights", "log"}
+
+
+@pytest.mark.parametrize("dep, fragment", [
+    ("train@small.log", "'train@small' has no output 'log'"),
+    ("train@*.log", "no output 'log' in variant(s) small"),
+])
+def test_a_dep_on_a_variants_own_output_must_name_a_variant_that_has_it(toy, dep, fragment):
+    _large_with_a_log(toy)
+    text = (toy / "pipeline.yaml").read_text() + (
+        f"  logged:\n    run: stages.toy:compare\n    deps: [{dep}]\n    outs: {{table: logged.json}}\n")
+    (toy / "pipeline.yaml").write_text(text)
+    with pytest.raises(PipelineError, match=re.escape(fragment)):
+        Project(toy)
+
+
+@pytest.mark.parametrize("outs, fragment", [
+    ("{weights: other.json}", "output(s) weights already in the stage's `outs`"),
+    ("{log: weights.json}", "one file name 'weights.json'"),
+    ("[train.log]", "`outs` must map output names to file names"),
+])
+def test_a_variants_outputs_are_checked(toy, outs, fragment):
+    _large_with_a_log(toy, outs)
+    with pytest.raises(PipelineError, match=re.escape(fragment)) as caught:
+        Project(toy)
+    assert "train@large" in str(caught.value)

@@ -74,6 +74,8 @@ def train(ctx):
     width = ctx.cfg.model.width
     weights = [((sum(ys) + i * ctx.cfg.model.depth + ctx.seed) % 997) / 997 for i in range(width)]
     _write_json(ctx.output("weights"), {"width": width, "weights": weights})
+    if ctx.has_output("log"):  # a variant may declare this output of its own
+        ctx.output("log").write_text(f"width {width}\n")
     ctx.summary["width"] = width
 
 
