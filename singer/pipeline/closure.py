@@ -20,17 +20,13 @@ loaded lies inside its traced closure.
 from __future__ import annotations
 
 import ast
-import json
-import os
 import sys
-import time
 from dataclasses import dataclass
 from pathlib import Path
 
-from singer.store.fsutil import atomic_write_text
-from singer.store.hashing import RACY_WINDOW_NS
+from singer.store.hashing import FileFactCache
 
-IMPORT_CACHE_VERSION = 3
+IMPORT_CACHE_VERSION = 4  # 4: an entry holds [imports, bindings] as one fact
 _STDLIB = frozenset(sys.stdlib_module_names) | {"__future__", "__main__"}
 
 
@@ -40,21 +36,11 @@ class Closure:
     third_party: tuple[str, ...]  # top-level module names outside the project and stdlib, sorted
 
 
-class ImportCache:
+class ImportCache(FileFactCache):
     """Persistent map from a source file's stat signature to the module names it imports and
     the names its top level binds (`bindings`)."""
 
-    def __init__(self, path: Path | None):
-        self.path = path
-        self._entries: dict[str, list] = {}
-        self._dirty = False
-        if path is not None:
-            try:
-                data = json.loads(path.read_text())
-                if data.get("v") == IMPORT_CACHE_VERSION:
-                    self._entries = data["files"]
-            except (OSError, ValueError, KeyError, AttributeError):
-                self._entries = {}
+    version = IMPORT_CACHE_VERSION
 
     def imports(self, path: Path, module: str, is_package: bool) -> list[str]:
         return self._facts(path, module, is_package)[0]
@@ -64,25 +50,11 @@ class ImportCache:
         return self._facts(path, module, is_package)[1]
 
     def _facts(self, path: Path, module: str, is_package: bool) -> list:
-        absolute = os.path.abspath(path)
-        st = os.stat(absolute)
-        signature = [st.st_ino, st.st_mtime_ns, st.st_ctime_ns, st.st_size, module]
-        entry = self._entries.get(absolute)
-        if entry is not None and entry[:5] == signature:
-            return entry[5:7]
-        tree = _parse(Path(absolute).read_bytes(), absolute)
-        facts = [_imported_names(tree, module, is_package), top_level_bindings(tree)]
-        if time.time_ns() - st.st_mtime_ns > RACY_WINDOW_NS:  # as StatCache: an edit in the same tick
-            self._entries[absolute] = signature + facts
-            self._dirty = True
-        return facts
+        def parse(absolute: str) -> list:
+            tree = _parse(Path(absolute).read_bytes(), absolute)
+            return [_imported_names(tree, module, is_package), top_level_bindings(tree)]
 
-    def save(self) -> None:
-        if self._dirty and self.path is not None:
-            self.path.parent.mkdir(parents=True, exist_ok=True)
-            atomic_write_text(self.path, json.dumps({"v": IMPORT_CACHE_VERSION, "files": self._entries},
-                                                    separators=(",", ":")))
-            self._dirty = False
+        return self.fact(path, parse, module)
 
 
 def _prefixes(dotted: str) -> list[str]:

@@ -36,12 +36,17 @@ def sha256_file(path: str | os.PathLike) -> str:
     return digest.hexdigest()
 
 
-class StatCache:
-    """Persistent map from a file's stat signature to its sha256.
+class FileFactCache:
+    """Persistent map from a file's stat signature (and a key of the caller's) to one fact
+    computed from its bytes: its sha256 (`StatCache`), the names it imports (the engine's
+    import cache).
 
     Loaded once, consulted per file, written back (atomically) only when something changed.
     Concurrent writers are harmless: every entry is a fact about a file, the last writer wins.
+    An entry is `[inode, mtime_ns, ctime_ns, size, *key, fact]` under the file's absolute path.
     """
+
+    version: int | None = None  # set: the file is {"v": version, "files": entries}, dropped when it differs
 
     def __init__(self, path: Path | None):
         self.path = path
@@ -49,30 +54,37 @@ class StatCache:
         self._dirty = False
         if path is not None:
             try:
-                self._entries = json.loads(path.read_text())
-            except (OSError, ValueError):
+                data = json.loads(path.read_text())
+                entries = data if self.version is None else (data["files"] if data.get("v") == self.version else {})
+                self._entries = entries if isinstance(entries, dict) else {}
+            except (OSError, ValueError, KeyError, AttributeError, TypeError):
                 self._entries = {}
 
-    @staticmethod
-    def _signature(st: os.stat_result) -> list:
-        return [st.st_ino, st.st_mtime_ns, st.st_ctime_ns, st.st_size]
-
-    def hash(self, path: str | os.PathLike) -> str:
-        """sha256 of the file at `path`, from the cache when its stat signature is unchanged."""
+    def fact(self, path: str | os.PathLike, compute, *key):
+        """compute(absolute path), from the cache when the file's stat signature and `key` match."""
         absolute = os.path.abspath(path)
         st = os.stat(absolute)
-        signature = self._signature(st)
+        signature = [st.st_ino, st.st_mtime_ns, st.st_ctime_ns, st.st_size, *key]
         entry = self._entries.get(absolute)
-        if entry is not None and entry[:4] == signature:
-            return entry[4]
-        digest = sha256_file(absolute)
+        if entry is not None and entry[:-1] == signature:
+            return entry[-1]
+        value = compute(absolute)
         if time.time_ns() - st.st_mtime_ns > RACY_WINDOW_NS:
-            self._entries[absolute] = signature + [digest]
+            self._entries[absolute] = signature + [value]
             self._dirty = True
-        return digest
+        return value
 
     def save(self) -> None:
         if self._dirty and self.path is not None:
             self.path.parent.mkdir(parents=True, exist_ok=True)
-            atomic_write_text(self.path, json.dumps(self._entries, separators=(",", ":")))
+            data = self._entries if self.version is None else {"v": self.version, "files": self._entries}
+            atomic_write_text(self.path, json.dumps(data, separators=(",", ":")))
             self._dirty = False
+
+
+class StatCache(FileFactCache):
+    """Persistent map from a file's stat signature to its sha256 (see `FileFactCache`)."""
+
+    def hash(self, path: str | os.PathLike) -> str:
+        """sha256 of the file at `path`, from the cache when its stat signature is unchanged."""
+        return self.fact(path, sha256_file)
