@@ -102,6 +102,31 @@ def test_import_cache_is_reused_and_invalidated_by_edits(tmp_path):
     assert again.imports(path, "m", False) == ["b"]
 
 
+def test_an_import_cache_of_another_version_is_not_trusted(tmp_path):
+    """The file says its format version; entries of another (or a corrupt file) are parsed anew."""
+    import json
+    import os
+
+    from singer.pipeline.closure import IMPORT_CACHE_VERSION
+
+    path = _write(tmp_path, "m.py", "import a\n")
+    os.utime(path, (1_000_000, 1_000_000))  # old enough for the cache to keep it
+    cache_file = tmp_path / "imports.json"
+    cache = ImportCache(cache_file)
+    cache.imports(path, "m", False)
+    cache.save()
+    data = json.loads(cache_file.read_text())
+    assert data["v"] == IMPORT_CACHE_VERSION and str(path) in data["files"]
+    entry = data["files"][str(path)]
+    entry[-1] = [["forged"], []]
+    cache_file.write_text(json.dumps(data))
+    assert ImportCache(cache_file).imports(path, "m", False) == ["forged"]  # same version: trusted
+    cache_file.write_text(json.dumps({**data, "v": IMPORT_CACHE_VERSION - 1}))
+    assert ImportCache(cache_file).imports(path, "m", False) == ["a"]
+    cache_file.write_text("{not json")
+    assert ImportCache(cache_file).imports(path, "m", False) == ["a"]
+
+
 # ---- a small project exercising the engine -----------------------------------------------
 PIPELINE = """
 stages:
