@@ -131,14 +131,15 @@ def fly_policy(ctx):
     if name == FINAL_POLICY:
         regimes += ev["hard_regimes"]
         options = {"hard_heldout_per_branch": int(ctx.cfg.evaluate.hard_heldout_per_branch)}
-    if ctx.has_output("mcap"):  # the variant that declares the flight log keeps its first flights' frames
-        options["mcap_episodes"] = int(ctx.cfg.evaluate.mcap_episodes)
     if name == VERIFY:
         options = {"arrival_rule": (float(ctx.cfg.verify.threshold), int(ctx.cfg.verify.consecutive))}
+    logged = ctx.has_output("mcap")  # the variant that declares the flight log keeps its first flights' frames
+    if logged:
+        options["mcap_episodes"] = int(ctx.cfg.evaluate.mcap_episodes)
     flights_out = _seen_flights(ctx, ev, **options)
     flights_out.fly([(name, ev["learned"], regimes, ())], f"evaluate {name} ({ev['learned']})")
     flights_out.write(ctx.output("episodes"))
-    if ctx.has_output("mcap"):
+    if logged:
         flights_out.write_log(ctx.output("mcap"))
     ctx.summary.update(episodes=len(flights_out.table), policy=name,
                        seen_success=flights_out.table.seen_success([name])[name])

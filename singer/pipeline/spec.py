@@ -363,7 +363,7 @@ def load_spec(project: Path, check_imports: bool = True) -> PipelineSpec:
                 files=d["files"],
                 deps=resolved,
                 dep_templates=templates,
-                outs={**d["outs"], **(d["variant_outs"].get(variant, {}) if variant else {})},
+                outs=_outs_of(d, variant),
                 overrides=dict(d["variants"][variant]) if variant else {},
                 desc=d["desc"],
                 publish=d["publish"],
@@ -390,22 +390,27 @@ def _expand_dep(stage: str, dep: str, definitions: dict, bases: dict) -> list[st
             raise _fail(stage, f"dep '{dep}': stage '{base}' has no variants")
         return [f"{base}.{out}"]
     if variant is None:
-        if out not in target["outs"] and not any(out in o for o in target["variant_outs"].values()):
+        if not any(out in _outs_of(target, v) for v in target["variants"]):
             raise _fail(stage, f"dep '{dep}': stage '{base}' has no output '{out}' "
                                f"(outputs: {', '.join(target['outs']) or 'none'})")
         raise _fail(stage, f"dep '{dep}': stage '{base}' has variants; name one ({', '.join(bases[base])}) or use '{base}@*.{out}'")
     if variant == "*":
-        lacking = [v for v in target["variants"] if out not in target["outs"] and out not in target["variant_outs"].get(v, {})]
+        lacking = [v for v in target["variants"] if out not in _outs_of(target, v)]
         if lacking:
             raise _fail(stage, f"dep '{dep}': stage '{base}' has no output '{out}' in variant(s) {', '.join(lacking)} "
                                f"(outputs of every variant: {', '.join(target['outs']) or 'none'})")
         return [f"{name}.{out}" for name in bases[base]]
     if variant not in target["variants"]:
         raise _fail(stage, f"dep '{dep}': stage '{base}' has no variant '{variant}' (variants: {', '.join(target['variants'])})")
-    own = {**target["outs"], **target["variant_outs"].get(variant, {})}
+    own = _outs_of(target, variant)
     if out not in own:
         raise _fail(stage, f"dep '{dep}': stage '{base}@{variant}' has no output '{out}' (outputs: {', '.join(own) or 'none'})")
     return [f"{base}@{variant}.{out}"]
+
+
+def _outs_of(definition: dict, variant: str | None) -> dict[str, str]:
+    """A stage's outputs, with those its variant adds (pass 1's definition)."""
+    return {**definition["outs"], **(definition["variant_outs"].get(variant, {}) if variant else {})}
 
 
 def _outs(where: str, outs) -> dict[str, str]:
