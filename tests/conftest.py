@@ -79,7 +79,7 @@ def project_copy(tmp_path_factory) -> Path:
 
 
 # Shared expensive fixtures, by name: tests that use one run on the same xdist worker, so it is
-# built once per session (`make test` runs two workers with --dist loadgroup).
+# built once per test run (`make test` runs two workers with --dist loadgroup).
 SHARED_RUN_FIXTURES = ("tiny_bc",)
 
 

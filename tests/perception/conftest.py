@@ -5,7 +5,7 @@ from singer.perception.text import TextEncoder
 
 @pytest.fixture(scope="session")
 def text_encoder():
-    """One real MiniLM encoder for the whole session (loading takes a few seconds)."""
+    """One real MiniLM encoder per test process, so each xdist worker loads it once (a few seconds)."""
     return TextEncoder()
 
 

@@ -1,6 +1,6 @@
 """The expert and augment stages at profile=tiny: expert flights succeed, and augmentation
 is deterministic for a seed and independent of the number of workers; a DAgger round on Ray
-gives the bytes of the local run. All start from the session's tiny run (`tiny_bc`)."""
+gives the bytes of the local run. All start from the shared tiny run (`tiny_bc`, built once per test run)."""
 
 import hashlib
 import json
