@@ -1,9 +1,10 @@
-# DAgger's round budget (`singer study dagger_rounds`): does the small profile stop DAgger too early?
-# The small profile runs 5 rounds of 16 rollouts (the paper 12 of 30); at this stop's code every seed's
-# validation curve peaks at its last round. Here each seed runs 5 and 8 rounds; everything before DAgger
-# is shared (cached), and both points fly the same seen starts and unseen launches, so each policy at 8
-# rounds is paired with itself at 5. The 5-round members are the default study's (`make study`), cached.
-# Cost on 2 cores: about 8 min per 8-round member (dagger, failures, IQL and the DAgger/IQL flights rerun).
+# DAgger's round budget (`singer study dagger_rounds`): does the small profile end DAgger too early?
+# The small profile runs 5 rounds of 16 rollouts (the paper 12 of 30). In the default study of 2026-12-21
+# (README at 1771b30, AMD EPYC Zen 2) every seed's centroid validation curve ends at its highest point.
+# Here each seed runs 5 and 8 rounds; everything before DAgger is shared (cached), and both points fly the
+# same seen starts and unseen launches, so each policy at 8 rounds is paired with itself at 5. The 5-round
+# members are the default study's (`make study`), cached. Cost on 2 cores: 26 min 29 s for the three 8-round
+# members (2026-12-21, AMD EPYC Zen 2; dagger, failures, IQL and the DAgger/IQL flights rerun).
 members:
   r5_s0: [seed=0, dagger.rounds=5]
   r5_s1: [seed=1, dagger.rounds=5]
