@@ -2,19 +2,25 @@
 
     singer run [STAGE ...] [OVERRIDE ...] [--json] [--force STAGE] [--dry-run] [-m]
     singer status [STAGE ...] [OVERRIDE ...] [--json]
-    singer lineage TARGET [OVERRIDE ...] [--json | --dot]
-    singer show TARGET [OVERRIDE ...] [--json]
-    singer reproduce STAGE [OVERRIDE ...] [--keep] [--json]
+    singer lineage TARGET [OVERRIDE ...] [--latest | --key KEY] [--json | --dot]
+    singer show TARGET [OVERRIDE ...] [--latest | --key KEY] [--json]
+    singer reproduce STAGE [OVERRIDE ...] [--latest | --key KEY] [--keep] [--json]
     singer verify [--json]
     singer gc [--dry-run] [--keep N] [--json]
-    singer export TARGET PATH [OVERRIDE ...]
-    singer study [NAME] [OVERRIDE ...] [--members A,B] [--json]   (conf/study/NAME.yaml, default "default")
+    singer export TARGET PATH [OVERRIDE ...] [--latest | --key KEY]
+    singer study [NAME] [OVERRIDE ...] [--members A,B] [--publish DIR] [--json]   (conf/study/NAME.yaml, default "default")
     singer render ...            (delegates to singer.sim.render_cli.main)
 
 `--project DIR` (default: the current directory) works before or after the verb. An argument
 with `=` (or starting with `~`) is a Hydra override; anything else is a stage target.
 Exit codes: 0 success, 1 a stage failed (or verify found corruption, or reproduce found
 different bytes), 2 bad input.
+
+lineage, show, export and reproduce read the run of the config the overrides compose: bad
+overrides exit 2 as in `run`, and so does a stage not computed for that config (the message
+names the `singer run` that computes it). `--latest` takes the stage's newest run instead,
+`--key KEY` (a key or unique prefix) one of its runs; stderr then names the run and what
+differs from the composed config. A hash TARGET names one object or run, without overrides.
 
 Importing this module imports no heavy library: Hydra only when a config must be composed,
 pyarrow/mcap only in `show`.
@@ -106,7 +112,19 @@ def cmd_study(args) -> int:
         raise PipelineError(f"expected at most one study NAME, got {names}")
     echo = (lambda line: None) if args.json else (lambda line: print(line, flush=True))
     only = [m for group in (args.members or []) for m in group.split(",") if m]
-    result = run_study(_project(args), names[0] if names else "default", overrides, echo=echo, only=only or None)
+    import shlex
+
+    typed = list(getattr(args, "argv", None) or ["study", *args.items])
+    for i, word in enumerate(typed):  # the project is where it publishes: its path is no part of the recipe
+        if word == "--project" and i + 1 < len(typed):
+            del typed[i:i + 2]
+            break
+        if word.startswith("--project="):
+            del typed[i]
+            break
+    command = "singer " + shlex.join(typed)
+    result = run_study(_project(args), names[0] if names else "default", overrides, echo=echo, only=only or None,
+                       publish_to=args.publish, command=command)
     if args.json:
         print(json.dumps({"study": result.name, "status": result.status, "key": result.key,
                           "members": result.members, "outputs": result.outputs,
@@ -150,7 +168,7 @@ def _resolve(args):
     targets, overrides = _split(args.items)
     if len(targets) != 1:
         raise PipelineError(f"expected one TARGET (a stage, stage.out or a hash), got {targets or 'none'}")
-    target = resolve(_project(args), targets[0], overrides)
+    target = resolve(_project(args), targets[0], overrides, key=args.key, latest=args.latest)
     if target.note:
         print(target.note, file=sys.stderr)
     return target
@@ -224,14 +242,20 @@ def cmd_export(args) -> int:
 # ---- reproduce ---------------------------------------------------------------------------
 def cmd_reproduce(args) -> int:
     from singer.pipeline.engine import Project
-    from singer.pipeline.reproduce import format_text, reproduce
+    from singer.pipeline.reproduce import chosen_run, format_text, reproduce
 
     targets, overrides = _split(args.items)
     if len(targets) != 1:
         raise PipelineError(f"reproduce takes one stage, got {len(targets)}: {' '.join(targets) or '(none)'}")
-    project = Project(_project(args), overrides)
+    project = Project(_project(args), overrides)  # bad overrides exit 2 here, before anything is read
     try:
-        result = reproduce(project, targets[0], keep=args.keep,
+        expect = None
+        if args.key is not None or args.latest:
+            # Another run is recomputed under the overrides it was made with.
+            project, expect, note = chosen_run(project, targets[0], key=args.key, latest=args.latest)
+            if note:
+                print(note, file=sys.stderr)
+        result = reproduce(project, targets[0], keep=args.keep, key=expect,
                            err=(lambda line: None) if args.json else (lambda line: print(line, file=sys.stderr, flush=True)))
     finally:
         project.close()
@@ -306,6 +330,15 @@ def cmd_render(argv: list[str]) -> int:
 
 
 # ---- parser ------------------------------------------------------------------------------
+def _run_choice(p: argparse.ArgumentParser) -> None:
+    """--latest / --key: the read verbs use the run of the composed config unless told otherwise."""
+    group = p.add_mutually_exclusive_group()
+    group.add_argument("--latest", action="store_true",
+                       help="the stage's newest run, whatever config made it (stderr names it and what differs)")
+    group.add_argument("--key", metavar="KEY", default=None,
+                       help="the stage's run with this key (or unique key prefix)")
+
+
 def build_parser() -> argparse.ArgumentParser:
     common = argparse.ArgumentParser(add_help=False)
     common.add_argument("--project", metavar="DIR", default=argparse.SUPPRESS, help="project directory (default: current)")
@@ -327,6 +360,7 @@ def build_parser() -> argparse.ArgumentParser:
 
     p = sub.add_parser("lineage", parents=[common], help="where an artifact came from")
     p.add_argument("items", nargs="+", metavar="TARGET|OVERRIDE")
+    _run_choice(p)
     group = p.add_mutually_exclusive_group()
     group.add_argument("--json", action="store_true")
     group.add_argument("--dot", action="store_true")
@@ -334,12 +368,14 @@ def build_parser() -> argparse.ArgumentParser:
 
     p = sub.add_parser("show", parents=[common], help="an artifact's summary")
     p.add_argument("items", nargs="+", metavar="TARGET|OVERRIDE")
+    _run_choice(p)
     p.add_argument("--json", action="store_true")
     p.set_defaults(func=cmd_show)
 
     p = sub.add_parser("reproduce", parents=[common],
                        help="recompute a cached stage (sub-steps too) in a scratch store; compare the bytes")
     p.add_argument("items", nargs="+", metavar="STAGE|OVERRIDE")
+    _run_choice(p)
     p.add_argument("--keep", action="store_true", help="keep the scratch store with the recomputed outputs")
     p.add_argument("--json", action="store_true")
     p.set_defaults(func=cmd_reproduce)
@@ -357,6 +393,7 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("export", parents=[common], help="copy an artifact out of the store")
     p.add_argument("items", nargs="+", metavar="TARGET|OVERRIDE")
     p.add_argument("path", metavar="PATH")
+    _run_choice(p)
     p.set_defaults(func=cmd_export)
 
     p = sub.add_parser("study", parents=[common], help="run a study's members (cached), then its aggregate")
@@ -364,6 +401,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--json", action="store_true", help="print {study, status, key, members, outputs, seconds}")
     p.add_argument("--members", action="append", metavar="A,B",
                    help="run only these members and aggregate them as the study NAME-partial (results so far)")
+    p.add_argument("--publish", metavar="DIR", default=None,
+                   help="also publish the report with its provenance into DIR (e.g. docs/results/NAME); "
+                        "DIR's parent gets the index of the studies published there")
     p.set_defaults(func=cmd_study)
 
     sub.add_parser("render", help="render views of a scene (singer.sim.render_cli)", add_help=False)
@@ -392,6 +432,7 @@ def main(argv: list[str] | None = None) -> int:
         return cmd_render(argv[verb_at + 1:])
     parser = build_parser()
     args = _parse(parser, argv, verb_at)
+    args.argv = argv  # the command line as typed, for the provenance of what it publishes
     try:
         return args.func(args)
     except PipelineError as error:

@@ -54,6 +54,7 @@ class StudySpec:
     aggregate: str
     params: dict = field(default_factory=dict)
     publish: str | None = None
+    desc: str | None = None
 
 
 def study_names(project_dir) -> list[str]:
@@ -108,8 +109,11 @@ def load_study(project_dir, name: str, extra_members: dict[str, list[str]] | Non
     publish = data.get("publish")
     if publish is not None and (not isinstance(publish, str) or os.path.isabs(publish) or ".." in Path(publish).parts):
         raise PipelineError(f"{path}: 'publish' must be a relative folder inside the project, got {publish!r}")
+    desc = data.get("desc")
+    if desc is not None and not isinstance(desc, str):
+        raise PipelineError(f"{path}: 'desc' must be a string (what the study asks), got {desc!r}")
     return StudySpec(name=str(data.get("name") or name), members=members, inputs=list(inputs),
-                     aggregate=aggregate, params=params, publish=publish)
+                     aggregate=aggregate, params=params, publish=publish, desc=desc)
 
 
 class StudyContext:
@@ -173,14 +177,16 @@ def select_members(spec: StudySpec, only: list[str]) -> StudySpec:
         return spec
     return StudySpec(name=f"{spec.name}-partial", members={m: o for m, o in spec.members.items() if m in only},
                      inputs=spec.inputs, aggregate=spec.aggregate, params=spec.params,
-                     publish=f"{spec.publish}-partial" if spec.publish else None)
+                     publish=f"{spec.publish}-partial" if spec.publish else None, desc=spec.desc)
 
 
 def run_study(project_dir, name: str, overrides: list[str] | None = None, *, echo: Callable = print,
               err: Callable = None, extra_members: dict[str, list[str]] | None = None,
-              only: list[str] | None = None) -> StudyResult:
+              only: list[str] | None = None, publish_to: str | None = None,
+              command: str | None = None) -> StudyResult:
     """Run every member (cached per stage), then the aggregate (cached by its key); `only`:
-    just those members (`select_members`)."""
+    just those members (`select_members`). `publish_to`: also publish the outputs there with
+    their provenance (`singer.pipeline.provenance`), and rebuild that folder's parent index."""
     from singer.pipeline.closure import trace
     from singer.pipeline.engine import Project, Runner, _now, environment, exit_code, key_of
     from singer.store.fsutil import remove_tree
@@ -191,7 +197,17 @@ def run_study(project_dir, name: str, overrides: list[str] | None = None, *, ech
     if only:
         spec = select_members(spec, only)
     overrides = list(overrides or [])
+    explicit = None
+    if publish_to is not None:
+        from singer.pipeline.provenance import publish_folder
+
+        if only and set(only) != set(load_study(project_dir, name, extra_members).members):
+            raise PipelineError(f"--publish: a partial study ({', '.join(only)}) is not the study '{name}'; "
+                                f"publish the whole study")
+        explicit = publish_folder(Path(project_dir), publish_to)
+    command = command or " ".join(["singer", "study", name, *overrides])
     stages = [dep.rsplit(".", 1)[0] for dep in spec.inputs]
+    stage_keys: list[str] = []  # every stage run the members needed, for the provenance
     member_codes: dict[str, int] = {}
     member_inputs: dict[str, dict[str, dict]] = {}
     store = None
@@ -210,6 +226,7 @@ def run_study(project_dir, name: str, overrides: list[str] | None = None, *, ech
             return StudyResult(spec.name, "failed", None, member_codes, {}, time.perf_counter() - t0,
                                error=f"member '{member}' failed", bad_input=member_codes[member] == 2)
         member_inputs[member] = _member_inputs(project, results, spec, member)
+        stage_keys += [r.key for r in results if r.key and r.status in ("ran", "cached") and r.key not in stage_keys]
 
     # The aggregate's own closure, traced like a stage's run module.
     base = Project(project_dir, overrides)
@@ -230,7 +247,7 @@ def run_study(project_dir, name: str, overrides: list[str] | None = None, *, ech
     if store.record_complete(record):
         store.update_ref(f"study@{spec.name}", key, _now())
         outputs = {n: o["hash"] for n, o in record["outputs"].items()}
-        _publish(project_dir, spec, store, record["outputs"])
+        _publish(project_dir, spec, store, record, stage_keys, explicit, command, time.perf_counter() - t0)
         echo(f"study@{spec.name}  cached  {time.perf_counter() - t0:.2f}s")
         return StudyResult(spec.name, "cached", key, member_codes, outputs, time.perf_counter() - t0)
 
@@ -283,13 +300,28 @@ def run_study(project_dir, name: str, overrides: list[str] | None = None, *, ech
         err(text.rstrip())
         return StudyResult(spec.name, "failed", key, member_codes, {}, wall, error=text, bad_input=error_info["bad_input"])
     store.update_ref(f"study@{spec.name}", key, record["ended"])
-    _publish(project_dir, spec, store, outputs)
+    _publish(project_dir, spec, store, record, stage_keys, explicit, command, time.perf_counter() - t0)
     echo(f"study@{spec.name}  ran  {wall:.2f}s")
     return StudyResult(spec.name, "ran", key, member_codes, {n: o["hash"] for n, o in outputs.items()}, wall)
 
 
-def _publish(project_dir, spec: StudySpec, store, outputs: dict[str, dict]) -> None:
-    from singer.pipeline.engine import publish_copies
+def _publish(project_dir, spec: StudySpec, store, record: dict, stage_keys: list[str], explicit: Path | None,
+             command: str, seconds: float) -> None:
+    """The study's own `publish:` folder and the `--publish` one, each with the provenance
+    header; the `--publish` folder's parent gets its index rebuilt."""
+    from singer.pipeline.provenance import publish_study, study_provenance, write_index
 
-    if spec.publish:
-        publish_copies(Path(project_dir) / spec.publish, {n: store.object_path(o["hash"]) for n, o in outputs.items()})
+    root = Path(project_dir)
+    folders = [root / spec.publish] if spec.publish else []
+    if explicit is not None and explicit not in folders:
+        folders.append(explicit)
+    if not folders:
+        return
+    records = [r for r in (store.read_record(k) for k in stage_keys) if r]
+    files = {n: store.object_path(o["hash"]) for n, o in record["outputs"].items()}
+    for dest in folders:
+        provenance = study_provenance(root, dest, name=spec.name, desc=spec.desc, key=record["key"], record=record,
+                                      stage_records=records, command=command, seconds=seconds)
+        publish_study(dest, files, provenance)
+    if explicit is not None:
+        write_index(explicit.parent)

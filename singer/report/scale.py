@@ -22,7 +22,7 @@ import json
 import numpy as np
 
 from singer.report.stats import compare, format_p, summarize_seeds
-from singer.report.study import load_outcomes
+from singer.report.study import load_outcomes, verdict_line
 from singer.report.tables import wilson_interval
 
 
@@ -143,7 +143,7 @@ def aggregate(ctx) -> None:
     _figure(ctx.output("scale_curve.png"), rows, str(params.get("x_label", x_key)), regime=str(params.get("regime", "seen")))
     ctx.output("report.md").write_text(_markdown(ctx, rows, tests, points, x_key, perception, stratum_key))
     ctx.summary.update(members=len(ctx.members), points=sorted({x for x, _ in points.values()}), rows=len(rows),
-                       significant=sum(t["significant"] for t in tests))
+                       significant=sum(t["significant"] for t in tests), verdicts=[verdict_line(t) for t in tests])
 
 
 def _markdown(ctx, rows, tests, points, x_key: str, perception: str, stratum_key: str = "seed") -> str:

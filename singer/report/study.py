@@ -45,6 +45,28 @@ def _pct(x: float) -> str:
     return f"{100.0 * x:.1f}"
 
 
+def verdict_line(c: dict) -> str:
+    """One line per comparison row (as in comparisons.json), for the index of published studies:
+    "A beats B" only where the row is significant, as in the report's sentences. A trend row (a
+    scale study's point against its smallest) compares a policy with itself at two points."""
+    p = format_p(c["p_value"])
+    p_text = f"p {p}" if p.startswith("<") else f"p = {p}"
+    if c.get("kind") == "trend":
+        subject, a, b, where = f"{c['a']}: ", f"{c['x']:g}", f"{c['x_base']:g}", c["regime"]
+    else:
+        subject, a, b = "", c["a"], c["b"]
+        where = c["regime"] + (f" at {c['x']:g}" if isinstance(c.get("x"), (int, float)) else "")
+    if not c["significant"]:
+        return (f"{subject}{a} vs {b} ({where}): no significant difference "
+                f"({c['a_only']} vs {c['b_only']} of {c['pairs']}, {p_text})")
+    a_wins = c["a_only"] > c["b_only"]
+    winner, loser = (a, b) if a_wins else (b, a)
+    ahead = c["seeds_ahead"] if a_wins else c["seeds_behind"]
+    return (f"{subject}{winner} beats {loser} ({where}: {100 * abs(c['difference']):.1f} pts, "
+            f"{max(c['a_only'], c['b_only'])} vs {min(c['a_only'], c['b_only'])} of {c['pairs']}, {p_text}, "
+            f"ahead in {ahead} of {c['seeds']} seeds)")
+
+
 def aggregate(ctx) -> None:
     params = ctx.params
     perception = str(params.get("perception", "learned"))
@@ -81,7 +103,8 @@ def aggregate(ctx) -> None:
     _figure(ctx.output("success_by_seed.png"), rows, ctx.members)
     ctx.output("report.md").write_text(_markdown(ctx, rows, comparisons, perception))
     ctx.summary.update(members=len(ctx.members), variants=len(rows), comparisons=len(comparisons),
-                       significant=sum(c["significant"] for c in comparisons))
+                       significant=sum(c["significant"] for c in comparisons),
+                       verdicts=[verdict_line(c) for c in comparisons])
 
 
 def _markdown(ctx, rows, comparisons, perception: str) -> str:

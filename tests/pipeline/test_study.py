@@ -1,10 +1,12 @@
 """`singer study`: members cached per stage in one store, a cached aggregate in the lineage."""
 
 import json
+import subprocess
 
 import pytest
 
 from singer.pipeline.errors import PipelineError
+from singer.pipeline.provenance import GENERATED
 from singer.pipeline.study import load_study, run_study
 from singer.store import Store
 
@@ -30,14 +32,15 @@ def test_members_run_once_and_the_aggregate_is_cached(toy, calls):
     assert "rounds" not in done  # not upstream of the study's inputs
     rows = json.loads((toy / "reports/study/seeds/members.json").read_text())
     assert [r["member"] for r in rows] == ["s1", "s2"] and rows[1]["overrides"] == ["seed=2"]
-    assert (toy / "reports/study/seeds/report.md").read_text().startswith("# toy seeds")
+    report = (toy / "reports/study/seeds/report.md").read_text()
+    assert report.startswith(GENERATED) and "\n# toy seeds\n" in report  # the provenance header, then the aggregate's
 
     store = Store.for_project(toy)
     record = store.read_record(store.read_ref(f"study@{STUDY}")["key"])
     assert record["stage"] == "study" and record["variant"] == STUDY and record["status"] == "ok"
     assert set(record["inputs"]) == {"s1/compare.table", "s2/compare.table", "s1/make_numbers.table",
                                      "s2/make_numbers.table"}
-    assert "stages/toy_study.py" in record["code"] and record["summary"] == {"members": 2}
+    assert "stages/toy_study.py" in record["code"] and record["summary"] == {"members": 2, "verdicts": ["2 members aggregated"]}
 
     before = len(calls(toy))
     again, _ = _run(toy)
@@ -112,3 +115,54 @@ def test_a_subset_of_members_is_its_own_partial_study(toy, calls):
     assert whole.name == STUDY and calls(toy).count("make_numbers") == 2
     with pytest.raises(PipelineError, match="unknown member.*s9"):
         _run(toy, only=["s9"])
+
+
+def _git(project, *args):
+    subprocess.run(["git", "-C", str(project), *args], check=True, capture_output=True)
+
+
+def test_publish_writes_the_report_with_its_provenance_and_the_index(toy, singer):
+    _git(toy, "init", "-q")
+    _git(toy, "add", ".")
+    _git(toy, "-c", "user.name=t", "-c", "user.email=t@t", "commit", "-q", "-m", "toy")
+    head = subprocess.run(["git", "-C", str(toy), "rev-parse", "HEAD"], capture_output=True, text=True).stdout.strip()
+    proc = singer(toy, "study", STUDY, "--publish", "docs/results/seeds", check=0)
+    dest = toy / "docs/results/seeds"
+    provenance = json.loads((dest / "provenance.json").read_text())
+    assert provenance["commit"] == head and provenance["dirty"] == []
+    assert provenance["command"] == f"singer study {STUDY} --publish docs/results/seeds"
+    # make_numbers and compare per member and what they need: every distinct stage run, all on this CPU
+    assert provenance["stage_runs"] >= 4 and list(provenance["cpu"].values()) == [provenance["stage_runs"]]
+    assert provenance["verdicts"] == ["2 members aggregated"]
+    assert sorted(provenance["files"]) == sorted(["members.json", "report.md", "provenance.json"])
+    report = (dest / "report.md").read_text()
+    assert report.startswith(GENERATED) and f"| commit | {head[:10]} |" in report and "# toy seeds" in report
+    assert f"`singer study {STUDY} --publish docs/results/seeds`" in report
+    index = (toy / "docs/results/README.md").read_text()
+    assert index.startswith(GENERATED) and "## [seeds](seeds/report.md)" in index
+    assert "- 2 members aggregated" in index and head[:10] in index
+    # The study's own publish folder carries the same header.
+    own = (toy / "reports/study/seeds/report.md").read_text()
+    assert own.startswith(GENERATED) and f"| commit | {head[:10]} |" in own
+
+    # A tracked change shows as uncommitted; a file an earlier publish wrote and this one does not is removed,
+    # anything else in the folder is left alone.
+    (toy / "pipeline.yaml").write_text((toy / "pipeline.yaml").read_text() + "\n")
+    (dest / "old.png").write_text("x")
+    (dest / "notes.txt").write_text("mine")
+    provenance["files"].append("old.png")
+    (dest / "provenance.json").write_text(json.dumps(provenance))
+    singer(toy, "study", STUDY, "--publish", "docs/results/seeds", check=0)
+    again = json.loads((dest / "provenance.json").read_text())
+    assert again["dirty"] == ["pipeline.yaml"] and "uncommitted changes in 1 file" in (dest / "report.md").read_text()
+    assert not (dest / "old.png").exists() and (dest / "notes.txt").exists()
+
+
+def test_publish_refuses_a_folder_outside_the_project_or_a_partial_study(toy, singer, tmp_path):
+    proc = singer(toy, "study", STUDY, "--publish", str(tmp_path / "elsewhere" / "seeds"))
+    assert proc.returncode == 2 and "must lie inside the project" in proc.stderr
+    proc = singer(toy, "study", STUDY, "--publish", "seeds")
+    assert proc.returncode == 2 and "docs/results/NAME" in proc.stderr
+    proc = singer(toy, "study", STUDY, "--members", "s1", "--publish", "docs/results/seeds")
+    assert proc.returncode == 2 and "partial study" in proc.stderr
+    assert not (toy / "docs").exists()

@@ -7,7 +7,7 @@ import pyarrow.parquet as pq
 import pytest
 from report_testdata import StudyCtx
 
-from singer.report.study import aggregate, load_outcomes
+from singer.report.study import aggregate, load_outcomes, verdict_line
 
 
 def _episodes(path, flights):
@@ -69,7 +69,8 @@ def test_aggregate_tables_intervals_and_tests(tmp_path):
     report = ctx.output("report.md").read_text()
     assert "| dagger | seen | 7/10 | 5/10 |" in report and "dagger beats bc" in report
     assert ctx.output("success_by_seed.png").stat().st_size > 1000
-    assert ctx.summary == {"members": 2, "variants": 2, "comparisons": 1, "significant": 1}
+    assert ctx.summary == {"members": 2, "variants": 2, "comparisons": 1, "significant": 1,
+                           "verdicts": ["dagger beats bc (seen: 35.0 pts, 8 vs 1 of 20, p = 0.039, ahead in 2 of 2 seeds)"]}
     # Ahead in one member only (m1 reversed): the same kind of counts, no claim.
     m1_rev = _member([True, False, True] + [False] * 6 + [True], [True] * 5 + [False] * 5)
     inputs["m1"] = _episodes(tmp_path / "m1r.parquet", m1_rev)
@@ -78,3 +79,19 @@ def test_aggregate_tables_intervals_and_tests(tmp_path):
     c = json.loads(other.output("comparisons.json").read_text())[0]
     assert (c["seeds_ahead"], c["seeds_behind"]) == (1, 1) and not c["significant"]
     assert "not significant" in c["sentence"]
+
+
+def test_verdict_lines_claim_only_what_is_significant():
+    row = {"a": "iql@head", "b": "dagger@centroid", "regime": "hard_heldout", "a_only": 9, "b_only": 17, "pairs": 72,
+           "p_value": 0.169, "difference": -8 / 72, "seeds_ahead": 0, "seeds_behind": 3, "seeds": 3, "significant": False}
+    assert verdict_line(row) == ("iql@head vs dagger@centroid (hard_heldout): no significant difference "
+                                 "(9 vs 17 of 72, p = 0.169)")
+    # B ahead and significant: B is the one that "beats".
+    row.update(a_only=4, b_only=37, p_value=1e-6, difference=-33 / 72, significant=True)
+    assert verdict_line(row).startswith("dagger@centroid beats iql@head (hard_heldout: 45.8 pts, 37 vs 4 of 72, p < 0.001, "
+                                        "ahead in 3 of 3 seeds)")
+    # A scale study's trend row: the policy at 8 against itself at 5.
+    trend = {"a": "dagger@centroid", "b": "dagger@centroid", "regime": "seen", "x": 8, "x_base": 5, "kind": "trend",
+             "a_only": 108, "b_only": 31, "pairs": 450, "p_value": 1e-9, "difference": 77 / 450, "seeds_ahead": 3,
+             "seeds_behind": 0, "seeds": 3, "significant": True}
+    assert verdict_line(trend) == "dagger@centroid: 8 beats 5 (seen: 17.1 pts, 108 vs 31 of 450, p < 0.001, ahead in 3 of 3 seeds)"

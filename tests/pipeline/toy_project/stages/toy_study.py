@@ -16,3 +16,4 @@ def aggregate(ctx):
     ctx.output("members.json").write_text(json.dumps(rows, sort_keys=True))
     ctx.output("report.md").write_text(f"# {ctx.params['title']}\n\n{len(rows)} members\n")
     ctx.summary["members"] = len(rows)
+    ctx.summary["verdicts"] = [f"{len(rows)} members aggregated"]
