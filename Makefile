@@ -3,19 +3,31 @@ VENV    := .venv
 BIN     := $(VENV)/bin
 SINGER  := $(BIN)/singer
 STAMP   := $(VENV)/.installed
+LOCK    := requirements.lock
 
-.PHONY: install run study test bench status lineage report clean
+.PHONY: install lock run study test bench status lineage report clean
 
 install: $(STAMP)
 
-# Re-installs only when pyproject.toml changes, so `make install` is idempotent and cheap.
-$(STAMP): pyproject.toml
+# Installs exactly the files requirements.lock names (each checked against its sha256), so every
+# machine gets the same numpy, numba, pyarrow, OMPL...; re-installs only when pyproject.toml or
+# the lock changes, so `make install` is idempotent and cheap.
+$(STAMP): pyproject.toml $(LOCK)
 	test -x $(BIN)/python || $(PY) -m venv $(VENV)
-	$(BIN)/pip install --quiet --upgrade pip
-	# torch first, pinned: the CPU wheel on disk, before anything can pull a CUDA build.
-	$(BIN)/pip install --quiet torch==2.13.0
-	$(BIN)/pip install --quiet -e '.[test]'
+	# First, alone: the locked pip, the locked setuptools (every build below uses it, not whatever
+	# an isolated build env would fetch) and torch, whose hash is the CPU wheel on disk, in before
+	# anything can pull a CUDA build.
+	grep -E '^(pip|setuptools|torch)==' $(LOCK) > $(VENV)/lock-first.txt
+	$(BIN)/pip install --quiet --require-hashes --no-deps -r $(VENV)/lock-first.txt
+	$(BIN)/pip install --quiet --require-hashes --no-build-isolation -r $(LOCK)
+	# The lock holds singer's whole closure, so singer itself brings nothing.
+	$(BIN)/pip install --quiet --no-deps --no-build-isolation -e .
 	touch $(STAMP)
+
+# Re-resolves pyproject.toml into requirements.lock, keeping the locked versions that still fit;
+# `make lock UPGRADE=1` moves everything to the newest versions that fit.
+lock:
+	$(PY) tools/lock.py $(if $(UPGRADE),--upgrade)
 
 run: install
 	$(SINGER) run
