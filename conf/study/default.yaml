@@ -1,6 +1,7 @@
 # The default study (`make study`): the default pipeline (profile small) at seeds 0, 1 and 2, in one store.
 # Each member is one `singer run` with its overrides, cached per stage: adding a member runs only that member.
 # Write your own ablation as another file here, e.g. members {plain: [policy.centroid=false], ...}.
+desc: The small profile at seeds 0, 1 and 2, one store; the paper's claims as paired tests (`make study`).
 members:
   seed0: [seed=0]
   seed1: [seed=1]
@@ -23,3 +24,12 @@ params:
     - [iql@full, dagger@centroid, hard_heldout]    # fresh starts of the same branches: the fair comparison
     - [iql@head, dagger@centroid, hard_heldout]
     # The verify variant (declared arrival) is left out of the default run: `singer study verify`.
+  claims:                      # the paper's claims, each judged by the comparison of the same [a, b, regime]
+    - {claim: DAgger beats BC (plain), a: dagger@plain, b: bc@plain, regime: seen}
+    - {claim: DAgger beats BC (centroid), a: dagger@centroid, b: bc@centroid, regime: seen}
+    - {claim: centroid conditioning helps DAgger, a: dagger@centroid, b: dagger@plain, regime: seen}
+    - {claim: centroid conditioning helps BC, a: bc@centroid, b: bc@plain, regime: seen}
+    - {claim: IQL (full actor) recovers hard failures, a: iql@full, b: dagger@centroid, regime: hard}
+    - {claim: IQL (full actor) recovers hard failures, a: iql@full, b: dagger@centroid, regime: hard_heldout}
+    - {claim: IQL (output layer) recovers hard failures, a: iql@head, b: dagger@centroid, regime: hard}
+    - {claim: IQL (output layer) recovers hard failures, a: iql@head, b: dagger@centroid, regime: hard_heldout}

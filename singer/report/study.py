@@ -98,16 +98,84 @@ def aggregate(ctx) -> None:
                             "seeds_ahead": verdict.seeds_ahead, "seeds_behind": verdict.seeds_behind,
                             "seeds": verdict.seeds, "significant": verdict.significant,
                             "sentence": verdict.sentence()})
+    claims = claim_rows(params.get("claims", []), rows, comparisons)
     ctx.output("variants.json").write_text(json.dumps(rows, indent=1, sort_keys=True))
     ctx.output("comparisons.json").write_text(json.dumps(comparisons, indent=1, sort_keys=True))
+    if claims:
+        ctx.output("claims.json").write_text(json.dumps(claims, indent=1, sort_keys=True))
     _figure(ctx.output("success_by_seed.png"), rows, ctx.members)
-    ctx.output("report.md").write_text(_markdown(ctx, rows, comparisons, perception))
+    ctx.output("report.md").write_text(_markdown(ctx, rows, comparisons, perception, claims))
     ctx.summary.update(members=len(ctx.members), variants=len(rows), comparisons=len(comparisons),
                        significant=sum(c["significant"] for c in comparisons),
                        verdicts=[verdict_line(c) for c in comparisons])
 
 
-def _markdown(ctx, rows, comparisons, perception: str) -> str:
+def paper_success(policy: str, regime: str):
+    """The paper's success rate for a policy in a regime (a PaperValue), where it reports one."""
+    from singer.report import tables as T
+
+    table = {"seen": T.PAPER_TABLE1, "hard": T.PAPER_TABLE3_HARD, "unseen": T.PAPER_UNSEEN}.get(regime, {})
+    return table.get(policy, {}).get("success")
+
+
+def claim_rows(claims, rows: list[dict], comparisons: list[dict]) -> list[dict]:
+    """Each of the paper's claims ({claim, a, b, regime}: "a beats b"), judged by the paired
+    comparison of the same name: reproduced where A is significantly ahead, reversed where B is,
+    otherwise not reproduced; with both pooled rates and the paper's, where it gives them. The
+    hard-branch claims compare on `hard` (the paper's selection starts) and `hard_heldout`."""
+    rates = {(r["policy"], r["regime"]): r for r in rows}
+    tests = {(c["a"], c["b"], c["regime"]): c for c in comparisons}
+    out = []
+    for claim in claims:
+        a, b, regime = claim["a"], claim["b"], claim["regime"]
+        c = tests.get((a, b, regime))
+        if c is None:
+            raise ValueError(f"claim {claim['claim']!r}: no comparison [{a}, {b}, {regime}] in the study's params")
+        if not c["significant"]:
+            verdict = "not reproduced: no significant difference"
+        elif c["a_only"] > c["b_only"]:
+            verdict = f"reproduced ({c['seeds_ahead']} of {c['seeds']} seeds ahead)"
+        else:
+            verdict = f"reversed: {b} is ahead ({c['seeds_behind']} of {c['seeds']} seeds)"
+        paper_regime = "hard" if regime == "hard_heldout" else regime
+        paper = {side: paper_success(policy, paper_regime) for side, policy in (("a", a), ("b", b))}
+        out.append({"claim": claim["claim"], "a": a, "b": b, "regime": regime, "verdict": verdict,
+                    "reproduced": bool(c["significant"] and c["a_only"] > c["b_only"]),
+                    "rate_a": _rate(rates.get((a, regime))), "rate_b": _rate(rates.get((b, regime))),
+                    "paper_a": None if paper["a"] is None else paper["a"].value,
+                    "paper_b": None if paper["b"] is None else paper["b"].value,
+                    "difference": c["difference"], "a_only": c["a_only"], "b_only": c["b_only"], "pairs": c["pairs"],
+                    "p_value": c["p_value"]})
+    return out
+
+
+def _rate(row: dict | None) -> dict | None:
+    if row is None:
+        return None
+    return {"pooled": row["pooled"], "ci": row["pooled_ci"],
+            "successes": sum(k[0] for k in row["per_member"].values()),
+            "flights": sum(k[1] for k in row["per_member"].values())}
+
+
+def claims_markdown(claims: list[dict]) -> list[str]:
+    """The claims table (the README's results table is this one, copied from the published study)."""
+    def rate(r):
+        return "-" if r is None else f"{_pct(r['pooled'])} [{_pct(r['ci'][0])}, {_pct(r['ci'][1])}]"
+
+    def paper(x):
+        return "-" if x is None else _pct(x)
+
+    lines = ["| paper claim (A beats B) | regime | A here % [95 % CI] | B here % [95 % CI] | paper A / B % | "
+             "paired difference | discordant A / B of pairs | p | verdict |",
+             "|---|---|---|---|---|---|---|---|---|"]
+    for c in claims:
+        lines.append(f"| {c['claim']} | {c['regime']} | {rate(c['rate_a'])} | {rate(c['rate_b'])} | "
+                     f"{paper(c['paper_a'])} / {paper(c['paper_b'])} | {100 * c['difference']:+.1f} pts | "
+                     f"{c['a_only']} / {c['b_only']} of {c['pairs']} | {format_p(c['p_value'])} | {c['verdict']} |")
+    return lines
+
+
+def _markdown(ctx, rows, comparisons, perception: str, claims: list[dict] | None = None) -> str:
     lines = [f"# Study `{ctx.name}`", ""]
     lines.append(f"{len(ctx.members)} members, one store; heatmaps: {perception}. Each member is one run of the pipeline:")
     lines.append("")
@@ -127,6 +195,13 @@ def _markdown(ctx, rows, comparisons, perception: str) -> str:
         cells.append(f"{_pct(r['pooled'])} [{_pct(r['pooled_ci'][0])}, {_pct(r['pooled_ci'][1])}]")
         cells.append(f"{_pct(r['mean'])} [{_pct(r['mean_ci'][0])}, {_pct(r['mean_ci'][1])}]")
         lines.append("| " + " | ".join(cells) + " |")
+    if claims:
+        lines += ["", "## The paper's claims", "",
+                  "Each claim is a paired comparison below; it is reproduced only where A is ahead with p < 0.05 "
+                  "and in a majority of members. Pooled rates with Wilson 95 % intervals; the paper's rates where "
+                  "it reports them (Tables 1 and 3; for `hard_heldout` the paper's hard-branch figure, flown there "
+                  "on the selection starts).", ""]
+        lines += claims_markdown(claims)
     lines += ["", "## Paired comparisons", "",
               "Exact McNemar test on the starts both variants flew (pairs within a member). A-only / B-only are the "
               "discordant pairs. A claim is made only when p < 0.05 and A leads in a majority of members.", "",

@@ -95,3 +95,32 @@ def test_verdict_lines_claim_only_what_is_significant():
              "a_only": 108, "b_only": 31, "pairs": 450, "p_value": 1e-9, "difference": 77 / 450, "seeds_ahead": 3,
              "seeds_behind": 0, "seeds": 3, "significant": True}
     assert verdict_line(trend) == "dagger@centroid: 8 beats 5 (seen: 17.1 pts, 108 vs 31 of 450, p < 0.001, ahead in 3 of 3 seeds)"
+
+
+def test_claims_are_judged_by_their_paired_comparison(tmp_path):
+    m0 = _member([True] * 7 + [False] * 3, [True, True] + [False] * 8)
+    m1 = _member([True] * 5 + [False] * 5, [True, False, True] + [False] * 6 + [True])
+    inputs = {"m0": _episodes(tmp_path / "m0.parquet", m0), "m1": _episodes(tmp_path / "m1.parquet", m1)}
+    claims = [{"claim": "DAgger beats BC", "a": "dagger", "b": "bc", "regime": "seen"},
+              {"claim": "BC beats DAgger", "a": "bc", "b": "dagger", "regime": "seen"}]
+    ctx = StudyCtx(tmp_path, inputs, {"comparisons": [["dagger", "bc", "seen"], ["bc", "dagger", "seen"]],
+                                      "claims": claims})
+    aggregate(ctx)
+    forward, backward = json.loads(ctx.output("claims.json").read_text())
+    assert forward["reproduced"] and forward["verdict"] == "reproduced (2 of 2 seeds ahead)"
+    assert forward["rate_a"]["successes"] == 12 and forward["rate_a"]["flights"] == 20
+    assert not backward["reproduced"] and backward["verdict"].startswith("reversed: dagger is ahead")
+    assert forward["paper_a"] is None  # not one of the paper's policies
+    report = ctx.output("report.md").read_text()
+    assert "## The paper's claims" in report and "| DAgger beats BC | seen | 60.0 [" in report
+    bad = StudyCtx(tmp_path / "bad", inputs, {"comparisons": [], "claims": claims}) if (tmp_path / "bad").mkdir() is None else None
+    with pytest.raises(ValueError, match="no comparison \\[dagger, bc, seen\\]"):
+        aggregate(bad)
+
+
+def test_the_papers_rates_come_from_its_tables():
+    from singer.report.study import paper_success
+
+    assert paper_success("bc@centroid", "seen").value == 0.807
+    assert paper_success("iql@full", "hard").value == 0.647
+    assert paper_success("bc@plain", "unseen") is None
