@@ -72,24 +72,58 @@ def _link_object(source: Store, dest: Store, digest: str) -> None:
         source.materialize(digest, target)
 
 
-def reproduce(project, target: str, *, keep: bool = False, echo=None, err=None) -> Reproduction:
-    """Recompute `target` (one stage, cached with all its inputs) in a scratch store and
-    compare. `project` is an engine Project; its store is only read."""
-    from singer.pipeline.engine import Project, Runner, assess
-
-    spec = project.spec
-    names = spec.resolve_targets([target])
+def _one_stage(project, target: str) -> str:
+    names = project.spec.resolve_targets([target])
     if len(names) != 1:
         raise PipelineError(f"reproduce takes one stage; '{target}' names {len(names)}: {', '.join(names)} "
                             f"(name one variant)")
-    name = names[0]
-    rows = {row.stage: row for row in assess(project, [name])}
-    not_cached = [stage for stage, row in rows.items() if row.state != "fresh"]
-    if not_cached:
-        missing = ", ".join(not_cached)
-        raise PipelineError(f"reproduce compares with a cached run, but {missing} "
-                            f"{'is' if len(not_cached) == 1 else 'are'} not cached with these settings: "
-                            f"run `singer run {name}` (with the same overrides) first")
+    return names[0]
+
+
+def chosen_run(project, target: str, *, key: str | None = None, latest: bool = False):
+    """For `--latest` / `--key`: (a Project composed with the overrides that run was made
+    with, its key, a note naming it or None). `project` is closed when it is replaced."""
+    from singer.pipeline.engine import Project, assess
+    from singer.pipeline.targets import describe_run, differences, pick_run
+
+    if key is not None and latest:
+        raise PipelineError("--key and --latest each choose a run; pass one of them")
+    name = _one_stage(project, target)
+    record = pick_run(project.store, name, key=key, latest=latest)
+    rows = assess(project, [name])
+    if rows[-1].state == "fresh" and rows[-1].key == record["key"]:
+        return project, record["key"], None  # the composed config's own run
+    how = "--latest" if latest else f"--key {key}"
+    note = (f"note: {name}: {how} picks a run other than this config's, recomputed under the overrides it was made with: "
+            f"{describe_run(record, differences(project, rows, name, record))}")
+    project.close()
+    made_with = list(record.get("overrides") or [])
+    try:
+        return Project(project.root, made_with, store=project.store), record["key"], note
+    except PipelineError as error:
+        raise PipelineError(f"run {record['key'][:12]} of {name} was made with overrides that do not compose "
+                            f"now ({' '.join(made_with)}): {error}") from None
+
+
+def reproduce(project, target: str, *, keep: bool = False, echo=None, err=None, key: str | None = None) -> Reproduction:
+    """Recompute `target` (one stage, cached with all its inputs) in a scratch store and
+    compare. `project` is an engine Project; its store is only read. `key`: the run that is
+    meant (`chosen_run`); its key must be the stage's key under `project`."""
+    from singer.pipeline.engine import Project, Runner, assess
+    from singer.pipeline.targets import differences, not_computed
+
+    name = _one_stage(project, target)
+    assessed = assess(project, [name])
+    rows = {row.stage: row for row in assessed}
+    if key is not None and rows[name].key != key:
+        # The run's own overrides give another key now: other code, inputs or files.
+        record = project.store.read_record(key) or {"key": key}
+        reasons = "; ".join(differences(project, assessed, name, record)) or "its key material differs"
+        raise PipelineError(f"run {key[:12]} of {name} cannot be recomputed from this checkout: under the overrides "
+                            f"it was made with, {name} has another key now ({reasons}); reproduce recomputes "
+                            f"with the code and files as they are")
+    if rows[name].state != "fresh":
+        raise PipelineError(f"reproduce compares with a cached run: {not_computed(project, assessed, name)}")
     reference = rows[name].record
     store: Store = project.store
     scratch_root = store.new_staging_dir(f"reproduce-{reference['key'][:12]}")
