@@ -23,6 +23,12 @@ from pathlib import Path
 STAGES = 12
 NOOP_REPEATS = 7
 GIB = 1024**3
+# Judged in docs/measurements.md (bench/measurements.py reads this literal).
+GOALS = {
+    "noop_run_median_s": ("<", 0.5, "no-op `singer run`, 12 up-to-date stages (s; DVC ~0.6)"),
+    "sha256_gb_per_s": (">=", 1.0, "sha256 of a 1 GiB file (GB/s)"),
+    "put_file_gb_per_s": (">=", 1.0, "ingest of a 1 GiB file, `Store.put_file` (GB/s)"),
+}
 
 
 def _write_project(root: Path) -> None:
@@ -102,7 +108,6 @@ def bench_noop(root: Path) -> dict:
         "python_startup_s": round(startup, 4),
         "first_cold_run_s": round(first, 3),
         "stages": STAGES,
-        "noop_goal_s": 0.5,
     }
 
 
@@ -157,7 +162,6 @@ def bench_ingest(tmp: Path) -> dict:
         "put_file_1gib_s": round(put_s, 3),
         "put_file_gb_per_s": round(GIB / put_s / 1e9, 3),
         "sha256_in_memory_gb_per_s": round(memory_gbps, 3),  # the CPU's ceiling right now
-        "ingest_goal_gb_per_s": 1.0,
     }
 
 

@@ -34,6 +34,11 @@ SETTINGS = {
     "fatrop_exact": dict(solver="fatrop", hessian="exact", tol=1e-6),
 }
 REFERENCE_SETTING = "sqp_qrqp_exact"
+# Judged in docs/measurements.md (bench/measurements.py reads this literal).
+GOALS = {
+    "N=40.sqp_hpipm_gn_tol1e-4_iter3 (default).median_ms":
+        ("<=", 3.3, "MPC solve, default solver at N=40, median (ms)"),
+}
 STEPS = 200
 
 

@@ -37,6 +37,15 @@ from singer.sim.render import SplatRenderer
 from singer.sim.scene import SH_C0, Scene
 
 RESOLUTIONS = ((64, 36), (160, 90), (640, 360))
+# Judged in docs/measurements.md (bench/measurements.py reads this literal).
+GOALS = {
+    "results.160x90_threads1.ms_per_frame": ("<=", 5.0, "render 160x90, 1 thread (ms per frame)"),
+    "results.160x90_threads2.ms_per_frame": ("<=", 5.0, "render 160x90, 2 threads (ms per frame)"),
+    "results.640x360_threads1.fps": (">=", 25.0, "render 640x360, 1 thread (frames/s)"),
+    "results.640x360_threads2.fps": (">=", 25.0, "render 640x360, 2 threads (frames/s)"),
+    "cull_identical": ("==", True, "frustum culling leaves every image bit-identical"),
+    "batch.batch_equals_threads1": ("==", True, "batched 2-thread render equals the 1-thread one"),
+}
 THREADS = (1, 2)
 POSES = 32
 REPEATS = 3
@@ -292,7 +301,6 @@ def main() -> dict:
         "repeats": REPEATS,
         "cpu_count": os.cpu_count(),
         "load_average_1min": round(os.getloadavg()[0], 2),
-        "goals_ms": {"160x90": 5.0, "640x360": 40.0},
         "cull_projected_fraction_mean": results[key]["cull_projected_fraction"],
         "cull_identical": all(r["cull_identical"] for r in results.values()),
         "results": results,

@@ -14,7 +14,8 @@ renderer's: before this was pinned, a row's torch ran on 2 threads or on 1 depen
 the process had flown before. (The stages render on one thread, with numba's serial builds,
 so their torch thread count is the one they set.)
 
-Goal (issue 12): >= 870 steps/s at the best B, 10x the 87 steps/s of the one-episode loop.
+Goal (issue 12, `GOALS`): >= 870 steps/s at the best B (`top_steps_per_s`: one process or two
+workers), 10x the 87 steps/s of the one-episode loop.
 
 `ceiling`: what the measured parts allow on this machine's cores. The rollout's own frames
 are recorded at the best B and split into the renderer's phases (cull, project, bin,
@@ -37,7 +38,10 @@ import time
 
 import numpy as np
 
-GOAL_STEPS_PER_S = 870.0
+# Judged in docs/measurements.md (bench/measurements.py reads this literal).
+GOALS = {
+    "top_steps_per_s": (">=", 870.0, "closed-loop episode-steps/s, 64x36, best B of one process or two workers"),
+}
 BEFORE_STEPS_PER_S = 87.0  # the one-episode loop (fly_policy) before batching, same machine
 
 
@@ -222,7 +226,7 @@ def main(width: int = 64, height: int = 36, batch_sizes=(1, 8, 32, 64), steps_pe
             "best_two_workers_batch": int(best_workers) if best_workers else None,
             "best_two_workers_steps_per_s": workers[best_workers]["steps_per_s"] if best_workers else None,
             "b1_steps_per_s": rows.get("1", {}).get("steps_per_s"), "before_steps_per_s": BEFORE_STEPS_PER_S,
-            "goal_steps_per_s": GOAL_STEPS_PER_S, "meets_goal": top >= GOAL_STEPS_PER_S, "ceiling": ceiling,
+            "top_steps_per_s": top, "ceiling": ceiling,
             "gaussians": int(fly.scene.means.shape[0]), "coarser_scenes": coarser}
 
 

@@ -4,7 +4,11 @@ stage wall times on the small profile.
 Each profile runs `singer run profile=P --json` in a scratch copy of the project with its own
 store, so nothing in the checkout (artifacts/, reports/latest/) is touched. Peak memory is
 the largest resident set of any process of the run (the CLI or a worker), as
-`/usr/bin/time -v` reports it. Goals from issue 7: small <= 15 min and < 6 GiB, tiny < 3 min.
+`/usr/bin/time -v` reports it. Goals (`GOALS`, from issue 7): small <= 15 min and < 6 GiB,
+tiny <= 3 min; issue 11: the default pipeline's no-op run (traced closures) < 0.25 s.
+
+`BENCH_PROFILES=tiny python -m bench stages` runs the quick half alone; such a result is a
+scratch one (`_scratch`), kept apart from the latest full run's.
 """
 
 from __future__ import annotations
@@ -20,9 +24,15 @@ from pathlib import Path
 from singer.pipeline.scratch import scratch_project
 
 ROOT = Path(__file__).resolve().parents[1]
-GOALS_S = {"small": 15 * 60, "tiny": 3 * 60}
-MEMORY_GOAL_GIB = 6.0
-NOOP_GOAL_S = 0.25  # issue 11: the default pipeline's no-op run with traced closures
+PROFILES = ("tiny", "small")
+# Judged in docs/measurements.md (bench/measurements.py reads this literal).
+GOALS = {
+    "small.wall_s": ("<=", 900, "`make run` (profile=small), fresh store: 15 min"),
+    "small.peak_rss_gib": ("<", 6.0, "`make run` peak memory, largest process (GiB)"),
+    "small.noop_run.median_s": ("<", 0.25, "no-op `singer run` of the default pipeline (s)"),
+    "tiny.wall_s": ("<=", 180, "`singer run profile=tiny`, fresh store: 3 min"),
+    "tiny.peak_rss_gib": ("<", 6.0, "profile=tiny peak memory, largest process (GiB)"),
+}
 
 
 def _run_profile(profile: str) -> tuple[list[dict], float, float, dict]:
@@ -66,21 +76,20 @@ def _noop(singer: list[str], profile: str, env: dict, bytecode: Path, repeats: i
         if index:  # the first one compiles the bytecode
             times.append(time.perf_counter() - start)
     times.sort()
-    return {"median_s": round(times[len(times) // 2], 4), "min_s": round(times[0], 4), "runs": len(times),
-            "goal_s": NOOP_GOAL_S}
+    return {"median_s": round(times[len(times) // 2], 4), "min_s": round(times[0], 4), "runs": len(times)}
 
 
 def main(profiles: tuple[str, ...] | None = None) -> dict:
     # BENCH_PROFILES=tiny python -m bench stages: the quick half alone.
-    profiles = profiles or tuple(p for p in os.environ.get("BENCH_PROFILES", "tiny,small").split(",") if p)
+    profiles = profiles or tuple(p for p in os.environ.get("BENCH_PROFILES", ",".join(PROFILES)).split(",") if p)
     out: dict = {}
+    if tuple(profiles) != PROFILES:
+        out["_scratch"] = f"profiles {', '.join(profiles)} only"
     for profile in profiles:
         started = time.perf_counter()
         results, wall, peak_gib, summary = _run_profile(profile)
         seconds = {r["stage"]: round(float(r["seconds"]), 2) for r in results}
         row = {"wall_s": round(wall, 1), "peak_rss_gib": round(peak_gib, 3), "stage_seconds": seconds,
-               "wall_goal_s": GOALS_S.get(profile), "peak_rss_goal_gib": MEMORY_GOAL_GIB,
-               "meets_goals": wall <= GOALS_S.get(profile, float("inf")) and peak_gib < MEMORY_GOAL_GIB,
                "bench_s": round(time.perf_counter() - started, 1)}
         row["noop_run"] = summary.pop("noop")
         if summary.get("epochs"):
@@ -89,6 +98,4 @@ def main(profiles: tuple[str, ...] | None = None) -> dict:
             row["bc_epochs"] = summary["epochs"]
             row["bc_peak_rss_mb"] = summary.get("peak_rss_mb")
         out[profile] = row
-        out[f"{profile}_wall_s"] = row["wall_s"]
-        out[f"{profile}_peak_rss_gib"] = row["peak_rss_gib"]
     return out
