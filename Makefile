@@ -42,6 +42,8 @@ TEST_WORKERS ?= 2
 test: install
 	$(BIN)/python -m pytest tests -n $(TEST_WORKERS) --dist loadgroup
 
+# Every benchmark -> bench/results/<cpu-kind>/<topic>.json, then docs/measurements.md regenerated
+# from them (`python -m bench TOPIC` reruns one topic and refreshes the document too).
 bench: install
 	$(BIN)/python -m bench
 
