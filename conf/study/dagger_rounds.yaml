@@ -5,6 +5,7 @@
 # same seen starts and unseen launches, so each policy at 8 rounds is paired with itself at 5. The 5-round
 # members are the default study's (`make study`), cached. Cost on 2 cores: 26 min 29 s for the three 8-round
 # members (2026-12-21, AMD EPYC Zen 2; dagger, failures, IQL and the DAgger/IQL flights rerun).
+desc: "Does the small profile end DAgger too early? 5 against 8 DAgger rounds per seed, paired on the same starts."
 members:
   r5_s0: [seed=0, dagger.rounds=5]
   r5_s1: [seed=1, dagger.rounds=5]

@@ -6,6 +6,7 @@
 # Cost on 2 cores: about 20 min of IQL per paper-budget member (100K steps of three 256-256 MLPs and the
 # head at batch 256). Only the IQL policies' flights (eval_iql@full / @head, under a minute) differ between
 # the two budgets of a seed: the other policies' flights (eval_bc@*, eval_dagger@*, eval_oracle: about 5 min) are shared.
+desc: "Does IQL's step budget explain the gap to the paper? The small profile's 3K / 1K IQL steps against the paper's 100K / 10K, three seeds, paired."
 common: ["engine.skip=[search,bc@plain]"]
 members:
   small_s0: [seed=0, iql.steps_full=3000, iql.steps_head=1000]

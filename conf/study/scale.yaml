@@ -5,7 +5,8 @@
 # order picks the same first 12 at every point, and the seen starts come from those 12 (evaluate.seen_branches).
 # The unseen launches keep 0.5 m from every training branch, so they differ between points.
 # Left out: the search/verify variant, failure collection and IQL, and dagger@plain (not on the curve).
-# Cost on 2 cores: see the README; every member is cached, so an interrupted study resumes.
+# Every member is cached, so an interrupted study resumes.
+desc: "Is behavioural cloning's failure a data problem? BC and DAgger at 12, 36 and 110 RRT* branches per target, three seeds, paired on the same starts."
 common: [expert.rrt_iterations=16000, evaluate.seen_branches=12, "engine.skip=[search,failures,dagger@plain]"]
 members:
   b12_s0: [seed=0, expert.nbranches=12]

@@ -2,6 +2,7 @@
 # profile leaves the verify variant out (its 15-minute budget), so each member puts it back
 # (`engine.skip=[]`); seed 0 reuses `make run`'s stages when the store is shared and adds only the
 # verify variant and a new evaluation.
+desc: "Beyond the paper: declared arrival (dagger@verify) against dagger@centroid on the paper's regimes and on search, distractor and absent starts, two seeds."
 members:
   seed0: [seed=0, "engine.skip=[]"]
   seed1: [seed=1, "engine.skip=[]"]

@@ -168,20 +168,23 @@ def _read_provenance(folder: Path) -> dict | None:
     return data if isinstance(data, dict) else None
 
 
-def write_index(results: Path) -> Path:
-    """`results/README.md`: one row per study published under `results`, newest data first
-    within each study's folder (one folder per study; a newer publish replaces the older)."""
+def write_index(results: Path, unpublished: dict[str, str | None] | None = None, where: str | None = None) -> Path:
+    """`results/README.md`: a section per study published under `results` (one folder per
+    study; a newer publish replaces the older), then the project's studies not published there
+    (`unpublished`: name -> what it asks), with the command that would publish each (`where`:
+    the results folder as the project names it)."""
+    where = where or results.name
     studies = []
     for folder in sorted(p for p in results.iterdir() if p.is_dir() and not p.name.startswith(".")):
         p = _read_provenance(folder)
         if p is not None:
             studies.append((folder.name, p))
     lines = [GENERATED, "", "# Results", "",
-             "Each folder is one study's report as `singer study NAME --publish docs/results/NAME` wrote it: the "
+             f"Each folder is one study's report as `singer study NAME --publish {where}/NAME` wrote it: the "
              "tables, the figures and a provenance header (commit, CPU, training precision, lock, command, wall "
              "time). A newer run of a study replaces its folder; git keeps the older ones.", ""]
     if not studies:
-        lines.append("No study has been published here yet.")
+        lines += ["No study has been published here yet.", ""]
     for name, p in studies:
         commit = (p.get("commit") or "not in git")[:10] + (" (uncommitted changes)" if p.get("dirty") else "")
         cpus = ", ".join(p.get("cpu") or {}) or "unknown CPU"
@@ -193,6 +196,13 @@ def write_index(results: Path) -> Path:
                   f"{', '.join(p.get('precision') or {}) or 'not recorded'}.", ""]
         verdicts = p.get("verdicts") or []
         lines += [f"- {v}" for v in verdicts] or ["- (the aggregate states no verdicts)"]
+        lines.append("")
+    published = {name for name, _ in studies}
+    waiting = {n: d for n, d in sorted((unpublished or {}).items()) if n not in published}
+    if waiting:
+        lines += ["## Not published here yet", ""]
+        lines += [f"- `{name}`: {(desc or '').strip() or 'no description'} "
+                  f"`singer study {name} --publish {where}/{name}`" for name, desc in waiting.items()]
         lines.append("")
     path = results / INDEX_FILE
     partial = results / f".{INDEX_FILE}.{os.getpid()}.partial"

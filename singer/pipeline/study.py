@@ -324,4 +324,10 @@ def _publish(project_dir, spec: StudySpec, store, record: dict, stage_keys: list
                                       stage_records=records, command=command, seconds=seconds)
         publish_study(dest, files, provenance)
     if explicit is not None:
-        write_index(explicit.parent)
+        others = {}
+        for other in study_names(project_dir):
+            try:
+                others[other] = load_study(project_dir, other).desc
+            except PipelineError:
+                others[other] = None  # a broken study file still gets listed; `singer study` names its fault
+        write_index(explicit.parent, others, explicit.parent.relative_to(root.resolve()).as_posix())

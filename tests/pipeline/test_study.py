@@ -141,6 +141,7 @@ def test_publish_writes_the_report_with_its_provenance_and_the_index(toy, singer
     index = (toy / "docs/results/README.md").read_text()
     assert index.startswith(GENERATED) and "## [seeds](seeds/report.md)" in index
     assert "- 2 members aggregated" in index and head[:10] in index
+    assert "--publish docs/results/NAME" in index and "## Not published here yet" not in index  # seeds is the toy's only study
     # The study's own publish folder carries the same header.
     own = (toy / "reports/study/seeds/report.md").read_text()
     assert own.startswith(GENERATED) and f"| commit | {head[:10]} |" in own
@@ -156,6 +157,13 @@ def test_publish_writes_the_report_with_its_provenance_and_the_index(toy, singer
     again = json.loads((dest / "provenance.json").read_text())
     assert again["dirty"] == ["pipeline.yaml"] and "uncommitted changes in 1 file" in (dest / "report.md").read_text()
     assert not (dest / "old.png").exists() and (dest / "notes.txt").exists()
+
+    # Another study of the project, not yet published, is listed with what it asks and how to publish it.
+    (toy / "conf/study/more.yaml").write_text((toy / "conf/study/seeds.yaml").read_text() + "desc: More seeds.\n")
+    singer(toy, "study", STUDY, "--publish", "docs/results/seeds", check=0)
+    index = (toy / "docs/results/README.md").read_text()
+    assert "## Not published here yet" in index
+    assert "- `more`: More seeds. `singer study more --publish docs/results/more`" in index
 
 
 def test_publish_refuses_a_folder_outside_the_project_or_a_partial_study(toy, singer, tmp_path):
