@@ -5,7 +5,7 @@ SINGER  := $(BIN)/singer
 STAMP   := $(VENV)/.installed
 LOCK    := requirements.lock
 
-.PHONY: install lock run study test bench status lineage report clean
+.PHONY: install lock run study publish readme test bench status lineage report clean
 
 install: $(STAMP)
 
@@ -35,6 +35,15 @@ run: install
 # Seeds 0, 1, 2 of the default pipeline in one store, then paired statistics (conf/study/default.yaml).
 study: install
 	$(SINGER) study default
+
+# The default study published into the repository (docs/results/default, with its provenance),
+# and the README's results table copied from it.
+publish: install
+	$(SINGER) study default --publish docs/results/default
+	$(MAKE) readme
+
+readme: install
+	$(BIN)/python tools/readme_results.py
 
 # Two workers: the heavy end-to-end tests are mostly single-threaded Python; tests sharing a
 # run fixture stay on one worker (tests/conftest.py). TEST_WORKERS=0 runs them in one process.
