@@ -157,7 +157,7 @@ def latest(results: list[Result]) -> dict[str, dict[str, Result]]:
     out: dict[str, dict[str, Result]] = {}
     for result in results:
         held = out.setdefault(result.kind, {}).get(result.topic)
-        if held is None or result.when > held.when:
+        if held is None or result.when >= held.when:  # a tie: the per-kind file, read last
             out[result.kind][result.topic] = result
     return out
 
