@@ -11,6 +11,8 @@ import pyarrow.parquet as pq
 import pytest
 import yaml
 
+from singer.pipeline.spec import load_spec
+
 
 def singer(project: Path, *args: str, check: bool = True) -> subprocess.CompletedProcess:
     env = {**os.environ, "SINGER_STORE": str(project / "artifacts")}
@@ -22,25 +24,10 @@ def singer(project: Path, *args: str, check: bool = True) -> subprocess.Complete
 
 
 def pipeline_stages(project: Path) -> dict[str, set[str]]:
-    """Every stage of the project's pipeline.yaml (foreach expanded to name@variant) -> the
-    stages it depends on directly."""
-    # `${variant}` would end a YAML flow list; hide its braces from the parser.
-    spec = yaml.safe_load((project / "pipeline.yaml").read_text().replace("${variant}", "__VARIANT__"))["stages"]
-    variants = {name: list(body.get("foreach") or []) for name, body in spec.items()}
-    stages = {}
-    for name, body in spec.items():
-        for variant in variants[name] or [None]:
-            producers = set()
-            entry = (body.get("foreach") or {}).get(variant) if variant and isinstance(body.get("foreach"), dict) else None
-            own = entry.get("deps", []) if isinstance(entry, dict) and "set" in entry else []  # a variant's own deps
-            for dep in body.get("deps", []) + body.get("optional_deps", []) + own:
-                producer = dep.replace("__VARIANT__", variant or "").rsplit(".", 1)[0]
-                if producer.endswith("@*"):
-                    producers |= {f"{producer[:-2]}@{v}" for v in variants[producer[:-2]]}
-                else:
-                    producers.add(producer)
-            stages[name if variant is None else f"{name}@{variant}"] = producers
-    return stages
+    """Every stage of the project's pipeline.yaml (foreach expanded to name@variant, `$group`
+    entries spliced) -> the stages it depends on directly, optional deps included."""
+    spec = load_spec(project, check_imports=False)
+    return {name: set(stage.dep_stages) for name, stage in spec.stages.items()}
 
 
 def report_outs(project: Path) -> dict[str, str]:

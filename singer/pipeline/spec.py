@@ -32,6 +32,12 @@ A variant is addressed `NAME@VARIANT`, its outputs `NAME@VARIANT.OUT`.
 `PipelineSpec.without(names)` leaves stages out (the config's `engine.skip`): a stage whose
 required dep comes from a left-out stage is left out too; an optional dep is dropped.
 
+An optional top-level `groups:` names a list once: `groups: {deps: {scene: [scene.ply, scene.meta]},
+params: {flight: [sim, camera]}, files: {weights: [model.path]}}`. An entry `$scene` in a stage's (or
+a variant's) `deps` / `optional_deps`, `$flight` in `params`, `$weights` in `files` stands for that
+list, spliced in place; a group may splice groups of its own kind. Expansion happens before anything
+else, so a stage with groups is the same stage as one with the lists written out.
+
 An optional top-level `schema: module:Dataclass` (imported from the project directory) is the
 config's type: the engine checks every composed config against it before any stage runs.
 """
@@ -49,7 +55,10 @@ import yaml
 from singer.pipeline.errors import PipelineError
 
 STAGE_KEYS = {"run", "code", "params", "files", "deps", "optional_deps", "outs", "foreach", "desc", "publish"}
-TOP_KEYS = {"stages", "schema"}
+TOP_KEYS = {"stages", "schema", "groups"}
+# A group's kind (its section under `groups:`) -> the list keys it may be spliced into.
+GROUP_KINDS = {"deps": ("deps", "optional_deps"), "params": ("params",), "files": ("files",)}
+GROUP_REF_RE = re.compile(r"^\$(?P<name>[A-Za-z_][A-Za-z0-9_\-]*)$")
 NAME_RE = re.compile(r"^[A-Za-z_][A-Za-z0-9_\-]*$")
 RUN_RE = re.compile(r"^[A-Za-z_][\w.]*:[A-Za-z_]\w*$")
 DEP_RE = re.compile(r"^(?P<stage>[A-Za-z_][A-Za-z0-9_\-]*)(@(?P<variant>[A-Za-z0-9_\-]+|\*))?\.(?P<out>[A-Za-z_][\w\-]*)$")
@@ -209,6 +218,98 @@ def _str_list(stage: str, key: str, value: Any) -> list[str]:
     return list(value)
 
 
+@dataclass
+class Group:
+    kind: str  # "deps", "params" or "files"
+    items: list[str]  # expanded: no `$name` left
+
+
+def _load_groups(raw: Any) -> dict[str, Group]:
+    """`groups:` checked and expanded: every group's list with its own `$name` entries spliced."""
+    if raw is None:
+        return {}
+    if not isinstance(raw, dict):
+        raise _fail(None, f"`groups` must map kinds ({', '.join(GROUP_KINDS)}) to named lists, got {raw!r}")
+    unknown = sorted(map(str, set(raw) - set(GROUP_KINDS)))
+    if unknown:
+        raise _fail(None, f"`groups`: unknown kind(s) {', '.join(unknown)} (kinds: {', '.join(GROUP_KINDS)})")
+    kinds: dict[str, str] = {}  # group name -> kind
+    lists: dict[str, list[str]] = {}
+    for kind, named in raw.items():
+        if not isinstance(named, dict):
+            raise _fail(None, f"`groups.{kind}` must map group names to lists, got {named!r}")
+        for name, items in named.items():
+            where = f"groups.{kind}.{name}"
+            if not isinstance(name, str) or not NAME_RE.match(name) or name == "variant":
+                raise _fail(None, f"{where}: a group name must match [A-Za-z_][A-Za-z0-9_-]* "
+                                  f"(and not be 'variant', which `${{variant}}` means)")
+            if name in kinds:
+                # One `$name` must mean one list, whatever key it stands in.
+                raise _fail(None, f"{where}: group '${name}' is already declared in `groups.{kinds[name]}`")
+            if not isinstance(items, list) or not all(isinstance(v, str) and v for v in items):
+                raise _fail(None, f"`{where}` must be a list of strings, got {items!r}")
+            kinds[name], lists[name] = kind, list(items)
+    done: dict[str, Group] = {}
+
+    def expand(name: str, path: list[str]) -> Group:
+        if name in done:
+            return done[name]
+        kind, where = kinds[name], f"groups.{kinds[name]}.{name}"
+        if name in path:
+            cycle = path[path.index(name):] + [name]
+            raise _fail(None, f"groups.{kinds[cycle[0]]}.{cycle[0]}: group cycle {' -> '.join('$' + n for n in cycle)}")
+        items: list[str] = []
+        for item in lists[name]:
+            ref = GROUP_REF_RE.match(item)
+            if ref is None:
+                if item.startswith("$"):
+                    raise _fail(None, f"{where}: '{item}' is not a group reference ($name)")
+                if item not in items:
+                    items.append(item)
+                continue
+            inner = ref["name"]
+            if inner not in kinds:
+                raise _fail(None, f"{where}: unknown group '{item}' ({_group_names(kinds, kind)})")
+            if kinds[inner] != kind:
+                raise _fail(None, f"{where}: '{item}' is a {kinds[inner]} group; a {kind} group splices "
+                                  f"{kind} groups only ({_group_names(kinds, kind)})")
+            items += [one for one in expand(inner, path + [name]).items if one not in items]
+        done[name] = Group(kind, items)
+        return done[name]
+
+    for name in lists:
+        expand(name, [])
+    return done
+
+
+def _group_names(kinds: dict[str, str], kind: str) -> str:
+    names = sorted(n for n, k in kinds.items() if k == kind)
+    return f"{kind} groups: {', '.join('$' + n for n in names)}" if names else f"no {kind} groups declared"
+
+
+def _splice(stage: str, key: str, items: list[str], groups: dict[str, Group]) -> list[str]:
+    """`items` with each `$name` replaced by that group's list, in place (a repeat keeps its first place)."""
+    kind = next(k for k, keys in GROUP_KINDS.items() if key in keys)
+    out: list[str] = []
+    for item in items:
+        ref = GROUP_REF_RE.match(item)
+        if ref is None:
+            if item.startswith("$"):
+                raise _fail(stage, f"`{key}`: '{item}' is not a group reference ($name)")
+            if item not in out:
+                out.append(item)
+            continue
+        group = groups.get(ref["name"])
+        kinds = {n: g.kind for n, g in groups.items()}
+        if group is None:
+            raise _fail(stage, f"`{key}`: unknown group '{item}' ({_group_names(kinds, kind)})")
+        if group.kind != kind:
+            raise _fail(stage, f"`{key}`: '{item}' is a {group.kind} group; `{key}` takes {kind} groups "
+                               f"({_group_names(kinds, kind)})")
+        out += [one for one in group.items if one not in out]
+    return out
+
+
 def load_spec(project: Path, check_imports: bool = True) -> PipelineSpec:
     """Parse and validate `<project>/pipeline.yaml` (everything but config params)."""
     path = project / "pipeline.yaml"
@@ -232,6 +333,7 @@ def load_spec(project: Path, check_imports: bool = True) -> PipelineSpec:
     schema = raw.get("schema")
     if schema is not None and (not isinstance(schema, str) or not RUN_RE.match(schema)):
         raise _fail(None, f"`schema` must be 'module:attribute' (a dataclass), got {schema!r}")
+    groups = _load_groups(raw.get("groups"))
     stages_raw = raw["stages"]
     if not isinstance(stages_raw, dict) or not stages_raw:
         raise _fail(None, "`stages:` must be a non-empty mapping")
@@ -253,14 +355,14 @@ def load_spec(project: Path, check_imports: bool = True) -> PipelineSpec:
         for rel in code:
             if not (project / rel).exists():
                 raise _fail(base, f"code path '{rel}' does not exist")
-        params = _str_list(base, "params", body.get("params"))
-        files = _str_list(base, "files", body.get("files"))
+        params = _splice(base, "params", _str_list(base, "params", body.get("params")), groups)
+        files = _splice(base, "files", _str_list(base, "files", body.get("files")), groups)
         for dotted in files:
             if not any(dotted == p or dotted.startswith(p + ".") for p in params):
                 raise _fail(base, f"`files` entry '{dotted}' is outside the stage's params ({', '.join(params) or 'none'}), "
                                   f"so the stage could not read it")
-        deps = _str_list(base, "deps", body.get("deps"))
-        optional_deps = _str_list(base, "optional_deps", body.get("optional_deps"))
+        deps = _splice(base, "deps", _str_list(base, "deps", body.get("deps")), groups)
+        optional_deps = _splice(base, "optional_deps", _str_list(base, "optional_deps", body.get("optional_deps")), groups)
         both = sorted(set(deps) & set(optional_deps))
         if both:
             raise _fail(base, f"{', '.join(both)} listed in both `deps` and `optional_deps`")
@@ -290,9 +392,11 @@ def load_spec(project: Path, check_imports: bool = True) -> PipelineSpec:
                         extra = overrides.get(key) or []
                         if not isinstance(extra, list) or not all(isinstance(x, str) for x in extra):
                             raise _fail(f"{base}@{variant}", f"`{key}` must be a list of {what} strings, got {extra!r}")
-                    variant_deps[variant] = list(overrides.get("deps") or [])
-                    variant_params[variant] = list(overrides.get("params") or [])
-                    variant_optional[variant] = list(overrides.get("optional_deps") or [])
+                    own = {key: _splice(f"{base}@{variant}", key, list(overrides.get(key) or []), groups)
+                           for key in ("deps", "params", "optional_deps")}
+                    variant_deps[variant] = own["deps"]
+                    variant_params[variant] = own["params"]
+                    variant_optional[variant] = own["optional_deps"]
                     own_outs = _outs(f"{base}@{variant}", overrides.get("outs"))
                     clash = sorted(set(own_outs) & set(outs))
                     if clash:
@@ -334,6 +438,11 @@ def load_spec(project: Path, check_imports: bool = True) -> PipelineSpec:
     bases: dict[str, list[str]] = {}
     for base, d in definitions.items():
         bases[base] = [f"{base}@{v}" for v in d["variants"]] if d["variants"] is not None else [base]
+    # A wrong dep in a group is reported where it is written (a `${variant}` one only where it is used).
+    for name, group in groups.items():
+        for dep in group.items if group.kind == "deps" else []:
+            if "${variant}" not in dep:
+                _expand_dep(None, dep, definitions, bases, where=f"groups.deps.{name}")
     expanded: dict[str, Stage] = {}
     for base, d in definitions.items():
         for name in bases[base]:
@@ -374,37 +483,41 @@ def load_spec(project: Path, check_imports: bool = True) -> PipelineSpec:
     return PipelineSpec(path=path, stages={n: expanded[n] for n in order}, bases=bases, schema=schema)
 
 
-def _expand_dep(stage: str, dep: str, definitions: dict, bases: dict) -> list[str]:
+def _expand_dep(stage: str | None, dep: str, definitions: dict, bases: dict, where: str | None = None) -> list[str]:
+    """`dep` of `stage` (or of the group at `where`) resolved to the outputs it names."""
+    def fail(message: str) -> PipelineError:
+        return PipelineError(f"pipeline.yaml: {where}: {message}") if where else _fail(stage, message)
+
     match = DEP_RE.match(dep)
     if not match:
-        raise _fail(stage, f"dep '{dep}' must look like 'stage.output' or 'stage@variant.output'")
+        raise fail(f"dep '{dep}' must look like 'stage.output' or 'stage@variant.output'")
     base, variant, out = match["stage"], match["variant"], match["out"]
     if base not in definitions:
-        raise _fail(stage, f"dep '{dep}': unknown stage '{base}'")
+        raise fail(f"dep '{dep}': unknown stage '{base}'")
     target = definitions[base]
     if target["variants"] is None:
         if out not in target["outs"]:
-            raise _fail(stage, f"dep '{dep}': stage '{base}' has no output '{out}' "
-                               f"(outputs: {', '.join(target['outs']) or 'none'})")
+            raise fail(f"dep '{dep}': stage '{base}' has no output '{out}' "
+                       f"(outputs: {', '.join(target['outs']) or 'none'})")
         if variant is not None:
-            raise _fail(stage, f"dep '{dep}': stage '{base}' has no variants")
+            raise fail(f"dep '{dep}': stage '{base}' has no variants")
         return [f"{base}.{out}"]
     if variant is None:
         if not any(out in _outs_of(target, v) for v in target["variants"]):
-            raise _fail(stage, f"dep '{dep}': stage '{base}' has no output '{out}' "
-                               f"(outputs: {', '.join(target['outs']) or 'none'})")
-        raise _fail(stage, f"dep '{dep}': stage '{base}' has variants; name one ({', '.join(bases[base])}) or use '{base}@*.{out}'")
+            raise fail(f"dep '{dep}': stage '{base}' has no output '{out}' "
+                       f"(outputs: {', '.join(target['outs']) or 'none'})")
+        raise fail(f"dep '{dep}': stage '{base}' has variants; name one ({', '.join(bases[base])}) or use '{base}@*.{out}'")
     if variant == "*":
         lacking = [v for v in target["variants"] if out not in _outs_of(target, v)]
         if lacking:
-            raise _fail(stage, f"dep '{dep}': stage '{base}' has no output '{out}' in variant(s) {', '.join(lacking)} "
-                               f"(outputs of every variant: {', '.join(target['outs']) or 'none'})")
+            raise fail(f"dep '{dep}': stage '{base}' has no output '{out}' in variant(s) {', '.join(lacking)} "
+                       f"(outputs of every variant: {', '.join(target['outs']) or 'none'})")
         return [f"{name}.{out}" for name in bases[base]]
     if variant not in target["variants"]:
-        raise _fail(stage, f"dep '{dep}': stage '{base}' has no variant '{variant}' (variants: {', '.join(target['variants'])})")
+        raise fail(f"dep '{dep}': stage '{base}' has no variant '{variant}' (variants: {', '.join(target['variants'])})")
     own = _outs_of(target, variant)
     if out not in own:
-        raise _fail(stage, f"dep '{dep}': stage '{base}@{variant}' has no output '{out}' (outputs: {', '.join(own) or 'none'})")
+        raise fail(f"dep '{dep}': stage '{base}@{variant}' has no output '{out}' (outputs: {', '.join(own) or 'none'})")
     return [f"{base}@{variant}.{out}"]
 
 
