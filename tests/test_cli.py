@@ -79,10 +79,113 @@ def test_show_parquet_json_and_stage(toy, singer):
     assert by_hash["outputs"][0]["hash"] == out["hash"]
 
 
-def test_show_falls_back_to_the_newest_run_when_config_differs(toy, singer):
+def _run_key(toy, singer, stage, *overrides) -> str:
+    """Run `stage` under `overrides`; its key."""
+    rows = json.loads(singer(toy, "run", stage, *overrides, "--json", check=0).stdout)
+    return next(r["key"] for r in rows if r["stage"] == stage)
+
+
+def _object(toy, digest) -> bytes:
+    from singer.store import Store
+
+    return Store.for_project(toy).object_path(digest).read_bytes()
+
+
+def test_read_verbs_refuse_overrides_that_run_refuses_and_write_nothing(toy, singer, tmp_path):
+    """The same composition and checks as `singer run`, the same message, before anything is read."""
     singer(toy, "run", "square", check=0)
-    proc = singer(toy, "show", "square", "square.power=9", check=0)
-    assert "not fresh for the current config" in proc.stderr
+    dest = tmp_path / "out.parquet"
+    for bad in ("nosuch.key=1", "profile=nope", "square.power=nan"):
+        expected = singer(toy, "run", "--dry-run", "square", bad, check=2).stderr
+        for verb in (["show", "square"], ["lineage", "square"], ["export", "square", str(dest)],
+                     ["reproduce", "square"]):
+            assert singer(toy, *verb, bad, check=2).stderr == expected, (verb, bad)
+    assert not dest.exists()
+
+
+def test_read_verbs_refuse_a_stage_not_computed_for_the_config(toy, singer, tmp_path):
+    newest = _run_key(toy, singer, "square")
+    dest = tmp_path / "out.parquet"
+    for verb in (["show", "square"], ["lineage", "square.table"], ["export", "square", str(dest)],
+                 ["reproduce", "square"]):
+        err = singer(toy, *verb, "square.power=9", check=2).stderr
+        assert "square was not computed for this config (key " in err, verb
+        assert "run `singer run square square.power=9` first" in err
+        # ...and what --latest would give instead: which run, made how, differing how.
+        assert f"pass --latest to use its newest run (key {newest[:12]}" in err
+        assert "with: no overrides; differs from this config: param square.power changed: 2 -> 9" in err
+        assert "--key KEY" in err
+    assert not dest.exists()
+    # Never computed under any config; and a key not known yet because upstream is stale too.
+    err = singer(toy, "export", "train@small.weights", str(dest), check=2).stderr
+    assert "train@small was not computed for this config" in err and "`singer run train@small` first" in err
+    assert "no complete run of train@small under any config" in err
+    err = singer(toy, "show", "train@small", "numbers.count=5", check=2).stderr
+    assert "nor was upstream square, so its key is not known yet" in err
+    assert not dest.exists()
+
+
+def test_latest_and_key_read_another_run_and_name_it(toy, singer, tmp_path):
+    first = _run_key(toy, singer, "square")
+    newest = _run_key(toy, singer, "square", "square.power=3")
+    first_hash = json.loads(singer(toy, "show", "square", "--json", check=0).stdout)["outputs"][0]["hash"]
+    newest_hash = json.loads(singer(toy, "show", "square", "square.power=3", "--json", check=0).stdout)["outputs"][0]["hash"]
+    dest = tmp_path / "latest.parquet"
+    proc = singer(toy, "export", "square", "square.power=9", "--latest", str(dest), check=0)
+    assert dest.read_bytes() == _object(toy, newest_hash)
+    assert f"--latest picks a run other than this config's: key {newest[:12]}" in proc.stderr
+    assert "with: square.power=3; differs from this config: param square.power changed: 3 -> 9" in proc.stderr
+    dest = tmp_path / "key.parquet"
+    proc = singer(toy, "export", "square.table", str(dest), "--key", first[:8], "square.power=9", check=0)
+    assert dest.read_bytes() == _object(toy, first_hash)
+    assert f"--key {first[:8]} picks a run other than this config's: key {first[:12]}" in proc.stderr
+    assert "param square.power changed: 2 -> 9" in proc.stderr
+    doc = json.loads(singer(toy, "show", "square", "--key", first, "square.power=3", "--json", check=0).stdout)
+    assert doc["key"] == first and doc["outputs"][0]["hash"] == first_hash
+    tree = json.loads(singer(toy, "lineage", "square", "--latest", "--json", check=0).stdout)["lineage"]
+    assert tree["key"] == newest and tree["params"] == {"square": {"fail": "none", "power": 3}}
+    # --key is the stage's own runs only, and one of them.
+    upstream = _run_key(toy, singer, "make_numbers")
+    assert "no run record of square has a key starting with" in singer(toy, "show", "square", "--key", upstream[:10], check=2).stderr
+    assert "expected a run key" in singer(toy, "show", "square", "--key", "xyz", check=2).stderr
+    assert singer(toy, "show", "square", "--key", first, "--latest", check=2).returncode == 2
+
+
+def test_a_fresh_target_is_its_own_config_s_run_not_the_newest(toy, singer, tmp_path):
+    mine = _run_key(toy, singer, "square", "square.power=3")
+    _run_key(toy, singer, "square")  # newer, another config
+    shown = singer(toy, "show", "square", "square.power=3", "--json", check=0)
+    assert shown.stderr == "" and json.loads(shown.stdout)["key"] == mine
+    digest = json.loads(shown.stdout)["outputs"][0]["hash"]
+    dest = tmp_path / "mine.parquet"
+    proc = singer(toy, "export", "square", "square.power=3", str(dest), check=0)
+    assert proc.stderr == "" and dest.read_bytes() == _object(toy, digest)
+    lineage = singer(toy, "lineage", "square", "square.power=3", "--json", check=0)
+    assert lineage.stderr == "" and json.loads(lineage.stdout)["lineage"]["key"] == mine
+    # --latest or --key naming the config's own run says nothing more either.
+    assert singer(toy, "show", "square", "square.power=3", "--key", mine[:10], check=0).stderr == ""
+
+
+def test_a_hash_target_takes_no_overrides_or_run_choice(toy, singer):
+    singer(toy, "run", "square", check=0)
+    digest = json.loads(singer(toy, "show", "square", "--json", check=0).stdout)["outputs"][0]["hash"]
+    assert "drop the overrides (square.power=3)" in singer(toy, "show", digest[:12], "square.power=3", check=2).stderr
+    assert "names one object or run already" in singer(toy, "export", digest[:12], "x", "--latest", check=2).stderr
+
+
+def test_a_study_target_is_its_newest_aggregate_of_the_same_settings(toy, singer):
+    singer(toy, "study", "seeds", check=0)
+    assert singer(toy, "lineage", "study@seeds", check=0).stderr == ""
+    err = singer(toy, "show", "study@seeds", "numbers.count=5", check=2).stderr
+    assert "study@seeds was not computed for these settings" in err
+    assert "overrides (none) -> numbers.count=5" in err and "run `singer study seeds numbers.count=5` first" in err
+    assert "unknown key nosuch.key" in singer(toy, "lineage", "study@seeds", "nosuch.key=1", check=2).stderr
+    proc = singer(toy, "lineage", "study@seeds", "numbers.count=5", "--latest", "--json", check=0)
+    assert json.loads(proc.stdout)["lineage"]["name"] == "study@seeds"
+    assert "--latest picks an aggregate of other settings" in proc.stderr
+    study = toy / "conf" / "study" / "seeds.yaml"
+    study.write_text(study.read_text().replace("title: toy seeds", "title: edited"))
+    assert "params changed in the study file" in singer(toy, "show", "study@seeds", check=2).stderr
 
 
 def test_lineage_text_json_dot(toy, singer):
@@ -215,5 +318,7 @@ def test_a_renamed_run_function_still_lets_status_and_show_inspect_the_store(toy
     spec = toy / "pipeline.yaml"
     spec.write_text(spec.read_text().replace("run: stages.toy:square", "run: stages.toy:square_renamed"))
     assert "run target changed" in singer(toy, "status", check=0).stdout
-    assert singer(toy, "show", "square", check=0).stdout.strip()
+    # The rename re-keys the stage, so its run is another config's now: asked for, it is shown.
+    assert "run target changed" in singer(toy, "show", "square", check=2).stderr
+    assert singer(toy, "show", "square", "--latest", check=0).stdout.strip()
     assert "no function 'square_renamed'" in singer(toy, "run", "--dry-run", check=2).stderr

@@ -150,13 +150,34 @@ def test_keep_leaves_a_store_with_the_recomputation(toy, run_statuses):
 
 
 def test_what_is_not_cached_or_not_one_stage_is_bad_input(toy, run_statuses, singer):
-    with pytest.raises(PipelineError, match="not cached with these settings.*singer run square"):
+    with pytest.raises(PipelineError, match="square was not computed for this config.*`singer run square` first"):
         _reproduce(toy, "square")
     run_statuses(toy, "square")
-    with pytest.raises(PipelineError, match="not cached with these settings"):
+    with pytest.raises(PipelineError, match="not computed for this config.*`singer run square square.power=3` first.*--latest"):
         _reproduce(toy, "square", "square.power=3")
     with pytest.raises(PipelineError, match="names 2: train@small, train@large"):
         _reproduce(toy, "train")
     bad = singer(toy, "reproduce", "square", "make_numbers", check=2)
     assert "reproduce takes one stage" in bad.stderr
     assert "unknown stage 'nonesuch'" in singer(toy, "reproduce", "nonesuch", check=2).stderr
+
+
+def test_latest_and_key_reproduce_another_run_under_its_own_overrides(toy, run_statuses, singer):
+    run_statuses(toy, "square", "square.power=3")
+    key = json.loads(singer(toy, "show", "square", "square.power=3", "--json", check=0).stdout)["key"]
+    for choice in (["--latest"], ["--key", key[:10]]):
+        proc = singer(toy, "reproduce", "square", *choice, "--json", check=0)
+        doc = json.loads(proc.stdout)
+        assert doc["identical"] and doc["key"] == key
+        assert f"picks a run other than this config's, recomputed under the overrides it was made with: key {key[:12]}" in proc.stderr
+        assert "with: square.power=3; differs from this config: param square.power changed: 3 -> 2" in proc.stderr
+    # The config's own run: nothing more is said.
+    assert singer(toy, "reproduce", "square", "square.power=3", "--latest", check=0).stderr == ""
+
+
+def test_a_run_the_code_has_moved_on_from_cannot_be_reproduced(toy, run_statuses, singer):
+    run_statuses(toy, "square")
+    module = toy / "stages" / "toy.py"
+    module.write_text(module.read_text() + "\nEDITED = True\n")
+    err = singer(toy, "reproduce", "square", "--latest", check=2).stderr
+    assert "cannot be recomputed from this checkout" in err and "code stages/toy.py changed" in err
