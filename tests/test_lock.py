@@ -178,6 +178,10 @@ def _tamper(text: str, name: str, line: str | None) -> str:
 
 
 HASH = " --hash=sha256:" + "0" * 64
+# pyproject's shape, fixed, so these checks of the checks hold whatever pyproject pins next.
+SAMPLE_PYPROJECT = {"project": {"dependencies": ["torch==2.13.0", "numpy", "gymnasium>=1.1"],
+                                "optional-dependencies": {"test": ["pytest-xdist"]}},
+                    "build-system": {"requires": ["setuptools>=68"]}}
 
 
 @pytest.mark.parametrize("name, line, expect", [
@@ -190,7 +194,7 @@ HASH = " --hash=sha256:" + "0" * 64
 ])
 def test_pyproject_check_catches_a_tampered_lock(lock_text, name, line, expect):
     pins, _ = parse_lock(_tamper(lock_text, name, line))
-    problems = pyproject_problems(pins, PYPROJECT)
+    problems = pyproject_problems(pins, SAMPLE_PYPROJECT)
     assert any(expect in p for p in problems), problems
 
 
@@ -231,6 +235,8 @@ def test_closure_check_catches_a_missing_and_a_stale_entry():
 
 def test_closure_check_catches_a_dropped_transitive_dependency(lock_text):
     _here(lock_text)
+    if "numba" not in parse_lock(lock_text)[0]:
+        pytest.skip("numba is no longer locked")
     pins, _ = parse_lock(_tamper(lock_text, "llvmlite", None))
     problems = closure_problems(pins, PYPROJECT, installed_requires)
     assert any(p.startswith("llvmlite") and "(required by numba) is not in the lock" in p for p in problems), problems

@@ -11,7 +11,8 @@ A throwaway venv with the newest pip resolves `-e .[test]`, the build backend (p
 pip itself with `pip install --dry-run --ignore-installed --report`, under the pip configuration
 in force, so torch resolves to the CPU wheel in the find-links folder. Without --upgrade the
 current lock's versions go in as constraints, so adding one dependency does not move the others;
-when they cannot all hold (say pyproject now pins another torch) it falls back to a fresh resolve.
+when they cannot all hold (say pyproject now pins another torch) it frees the versions of the
+packages pyproject names itself, and failing that resolves anew.
 The versions that changed are printed either way.
 
 The lock is valid for the interpreter and platform that made it (the header says which): wheels
@@ -88,19 +89,26 @@ def main(argv: list[str] | None = None) -> int:
         python = tmp / "venv" / "bin" / "python"
         subprocess.run([str(python), "-m", "pip", "install", "--quiet", "--upgrade", "pip"], check=True)
         report = tmp / "report.json"
-        proc = None
-        if old and not args.upgrade:
-            pins = tmp / "pins.txt"
-            pins.write_text("".join(f"{n}=={v}\n" for n, v in sorted(old.items())))
+        # Tries, most kept first: every locked version; all but those of the packages pyproject
+        # names itself (one of them may have had its specifier changed); none.
+        direct = {canonical(re.match(r"[A-Za-z0-9._-]+", r).group()) for r in roots[2:]
+                  + pyproject["project"]["dependencies"]
+                  + [r for rs in pyproject["project"].get("optional-dependencies", {}).values() for r in rs]}
+        tries = [] if args.upgrade or not old else [old, {n: v for n, v in old.items() if n not in direct}]
+        for keep in [*tries, {}]:
+            pins = None
+            if keep:
+                pins = tmp / "pins.txt"
+                pins.write_text("".join(f"{n}=={v}\n" for n, v in sorted(keep.items())))
             proc = resolve(python, roots, pins, report)
-            if proc.returncode != 0:
-                print("the locked versions no longer resolve together; resolving anew:\n"
-                      + proc.stderr.strip(), file=sys.stderr)
-        if proc is None or proc.returncode != 0:
-            proc = resolve(python, roots, None, report)
-            if proc.returncode != 0:
-                sys.stderr.write(proc.stdout + proc.stderr)
-                return proc.returncode
+            if proc.returncode == 0:
+                break
+            if keep:
+                why = (proc.stderr.strip().splitlines() or ["?"])[-1]
+                print(f"{len(keep)} locked versions do not resolve together ({why}); keeping fewer", file=sys.stderr)
+        if proc.returncode != 0:
+            sys.stderr.write(proc.stdout + proc.stderr)
+            return proc.returncode
         data = json.loads(report.read_text())
 
     own = canonical(pyproject["project"]["name"])
