@@ -4,7 +4,7 @@ Layout::
 
     objects/sha256/ab/cdef...     every output and sub-step file, once, by the sha256 of its
                                   bytes; read-only; written by temp file + rename
-    actions/<key>.json            one run record per stage key (see `singer.pipeline.engine`)
+    actions/<key>.json            one run record per stage key (see `singer.pipeline.records`)
     refs/<stage[@variant]>.json   {"key": newest key, "history": [recent keys, newest first]}
     substeps/<key>.json           one record per finished sub-step (files -> hashes)
     substeps/<key>/               that sub-step's files, materialized read-only (hard links)
