@@ -310,11 +310,14 @@ def _resolve_study(project_dir, store: Store, text: str, stage_part: str, out: s
 
 
 def _is_stage_name(project_dir, name: str) -> bool:
-    import yaml
+    # The spec's own parser: pipeline.yaml's `${variant}` and `$group` entries are not plain YAML lists.
+    from pathlib import Path
+
+    from singer.pipeline.spec import load_spec
 
     try:
-        with open(os.path.join(project_dir, "pipeline.yaml")) as handle:
-            raw = yaml.safe_load(handle)
-        return name.split("@")[0] in (raw.get("stages") or {})
-    except (OSError, yaml.YAMLError, AttributeError):
+        spec = load_spec(Path(project_dir), check_imports=False)
+    except PipelineError:
         return False
+    base = name.split("@")[0]
+    return base in spec.stages or base in spec.bases

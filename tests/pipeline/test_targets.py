@@ -49,3 +49,15 @@ def test_latest_is_the_newest_complete_run_in_the_ref_s_history(tmp_path):
     assert pick_run(store, "square", latest=True)["key"] == newer
     store.object_path(store.read_record(newer)["outputs"]["table"]["hash"]).unlink()  # gc'd
     assert pick_run(store, "square", latest=True)["key"] == older
+
+
+def test_stage_names_are_read_with_the_specs_parser():
+    # The shipped pipeline.yaml has `${variant}` inside flow lists, which plain YAML cannot read:
+    # a stage name that also looks like a hash must still be taken for the stage.
+    from pathlib import Path
+
+    from singer.pipeline.targets import _is_stage_name
+
+    repo = Path(__file__).resolve().parents[2]
+    assert _is_stage_name(repo, "bc@plain") and _is_stage_name(repo, "eval_dagger")
+    assert not _is_stage_name(repo, "deadbeef")
