@@ -16,6 +16,13 @@ target is in view. It ends
   the default, never ends an episode for that);
 - at `max_steps`.
 
+Those rules decide the outcome. With `min_steps`, a flight whose outcome is decided (settled,
+out of sight, at `max_steps`) flies on, unless it collides or the policy declares, until it has
+flown `min_steps` steps: its per-state `trace()` then covers a horizon another judgement asks
+for (`singer.learn.protocols`: the reference code's horizon may be longer than the settle, and a
+drone settled inside 2 m may still have to come within a smaller radius). The outcome,
+`final_distance` and `decided_step` stay those of the decision.
+
 Outcome, from the final state (the paper: target in the final field of view and within 2 m):
 "collision" if it collided; else "success" when the final state is within
 `success_distance` of the centroid with the target in view; else "out_of_sight" when the
@@ -64,7 +71,7 @@ class StepInfo:
     distance: float           # m, drone position to the target centroid
     target_in_view: bool
     done: bool
-    outcome: str | None       # set on the step that ends the episode
+    outcome: str | None       # set from the step that decides it (the one that ends the episode, unless it flies on)
 
 
 @dataclass
@@ -78,6 +85,9 @@ class EpisodeLog:
     distances: np.ndarray        # (T+1,) m
     in_view: np.ndarray          # (T+1,) bool
     collisions: np.ndarray       # (T+1,) bool
+    speeds: np.ndarray           # (T+1,) m/s, as the settle rule saw them
+    clearances: np.ndarray       # (T+1,) m, distance-field clearance (0 outside the bounds)
+    out_of_bounds: np.ndarray    # (T+1,) bool
 
 
 def target_radius(scene: Scene, target: Target, percentile: float = 95.0) -> float:
@@ -99,15 +109,17 @@ _BODY_FROM_CAMERA = frames.BODY_FROM_CAMERA.copy()
 
 @numba.njit(cache=True)
 def _judge(x, flat, fparams, centroid, exclusion, camera, radius, los_resolution, los_clearance):
-    """(collision, distance to the centroid, target in view) at state x (10,).
+    """(collision, distance to the centroid, target in view, clearance, out of bounds) at state
+    x (10,). Collision: clearance below `radius`, or out of the bounds (clearance is 0 there).
 
     camera = (fx, fy, cx, cy, width, height, near). In view: the centroid projects inside the
     image in front of the camera, and the segment camera -> centroid, sampled every
     `los_resolution` up to `exclusion` short of the centroid, keeps `los_clearance` wherever
     it lies inside the bounds (bounds do not occlude)."""
     px, py, pz = x[0], x[1], x[2]
-    collision = clearance_jit(flat, fparams, px, py, pz) < radius or not (
-        fparams[0] <= px <= fparams[3] and fparams[1] <= py <= fparams[4] and fparams[2] <= pz <= fparams[5])
+    clearance = clearance_jit(flat, fparams, px, py, pz)
+    outside = not (fparams[0] <= px <= fparams[3] and fparams[1] <= py <= fparams[4] and fparams[2] <= pz <= fparams[5])
+    collision = clearance < radius or outside
     dx0 = px - centroid[0]
     dy0 = py - centroid[1]
     dz0 = pz - centroid[2]
@@ -137,15 +149,15 @@ def _judge(x, flat, fparams, centroid, exclusion, camera, radius, los_resolution
     for j in range(3):
         pc[j] = _BODY_FROM_CAMERA[0, j] * body[0] + _BODY_FROM_CAMERA[1, j] * body[1] + _BODY_FROM_CAMERA[2, j] * body[2]
     if pc[2] <= camera[6]:
-        return collision, distance, False
+        return collision, distance, False, clearance, outside
     u = camera[0] * pc[0] / pc[2] + camera[2]
     v = camera[1] * pc[1] / pc[2] + camera[3]
     if not (0.0 <= u <= camera[4] - 1.0 and 0.0 <= v <= camera[5] - 1.0):
-        return collision, distance, False
+        return collision, distance, False, clearance, outside
     length = np.sqrt(offset[0] * offset[0] + offset[1] * offset[1] + offset[2] * offset[2])
     free_length = length - exclusion
     if free_length <= 0.0:
-        return collision, distance, True
+        return collision, distance, True, clearance, outside
     n = int(np.ceil(free_length / los_resolution)) + 1
     stop = free_length / length
     for k in range(n):
@@ -156,24 +168,27 @@ def _judge(x, flat, fparams, centroid, exclusion, camera, radius, los_resolution
         if not (fparams[0] <= sx <= fparams[3] and fparams[1] <= sy <= fparams[4] and fparams[2] <= sz <= fparams[5]):
             continue
         if clearance_jit(flat, fparams, sx, sy, sz) < los_clearance:
-            return collision, distance, False
-    return collision, distance, True
+            return collision, distance, False, clearance, outside
+    return collision, distance, True, clearance, outside
 
 
 @numba.njit(cache=True)
 def _judge_rows(states, flat, fparams, centroids, exclusions, camera, radii, los_resolution, los_clearance,
-                collision, distance, in_view):
+                collision, distance, in_view, clearance, outside):
     for b in range(states.shape[0]):
-        c, d, v = _judge(states[b], flat, fparams, centroids[b], exclusions[b], camera, radii[b],
-                         los_resolution[b], los_clearance[b])
+        c, d, v, m, o = _judge(states[b], flat, fparams, centroids[b], exclusions[b], camera, radii[b],
+                               los_resolution[b], los_clearance[b])
         collision[b] = c
         distance[b] = d
         in_view[b] = v
+        clearance[b] = m
+        outside[b] = o
 
 
 @numba.njit(cache=True)
 def _advance_rows(states, commands, accel, disturbances, dt, n_sub, flat, fparams, centroids, exclusions,
-                  camera, radii, los_resolution, los_clearance, applied, out_states, collision, distance, in_view):
+                  camera, radii, los_resolution, los_clearance, applied, out_states, collision, distance, in_view,
+                  clearance, outside):
     """Saturate commands[b], hold it for n_sub RK4 steps of dt (disturbances[b] (n_sub, 3) on
     v'), renormalize q, then judge the new state; for every row b."""
     for b in range(states.shape[0]):
@@ -181,7 +196,7 @@ def _advance_rows(states, commands, accel, disturbances, dt, n_sub, flat, fparam
         applied[b] = u
         out_states[b] = _rk4_hold(states[b], u, dt, n_sub, accel[b], disturbances[b], True)
     _judge_rows(out_states, flat, fparams, centroids, exclusions, camera, radii, los_resolution, los_clearance,
-                collision, distance, in_view)
+                collision, distance, in_view, clearance, outside)
 
 
 class Episode:
@@ -194,7 +209,7 @@ class Episode:
                  collision_radius: float = 0.15, out_of_sight_steps: int | None = None,
                  settle_steps: int | None = frames.CONTROL_HZ, settle_speed: float = 0.2,
                  occlusion_margin: float = 0.3, los_resolution: float = 0.05,
-                 los_clearance: float = 0.05):
+                 los_clearance: float = 0.05, min_steps: int = 0):
         start = np.array(start_state, dtype=np.float64).reshape(-1)  # a copy: the caller's array stays as it was
         if start.shape != (frames.STATE_DIM,) or not np.all(np.isfinite(start)):
             raise ValueError(f"start state must be 10 finite numbers (p, v, q wxyz), got {start_state!r}")
@@ -215,6 +230,8 @@ class Episode:
             raise ValueError(f"out_of_sight_steps must be >= 1 or None, got {out_of_sight_steps}")
         if settle_steps is not None and int(settle_steps) < 1:
             raise ValueError(f"settle_steps must be >= 1 or None, got {settle_steps}")
+        if int(min_steps) < 0:
+            raise ValueError(f"min_steps must be >= 0, got {min_steps}")
         if renderer is not None and getattr(renderer, "camera", camera) != camera:
             raise ValueError("the renderer's camera differs from the episode's camera")
 
@@ -225,6 +242,7 @@ class Episode:
         self.renderer = renderer
         self.params = params
         self.max_steps = int(max_steps)
+        self.min_steps = int(min_steps)
         self.rng = rng
         self.sensor_noise_std = float(sensor_noise_std)
         self.model_noise_std = float(model_noise_std)
@@ -244,6 +262,9 @@ class Episode:
         self.declared = False             # ended by the policy's own arrival declaration
         self.declared_step: int | None = None
         self._outcome: str | None = None
+        self._decided_step: int | None = None
+        self._decided_by: str | None = None   # collision | settled | out_of_sight | limit | declared
+        self._ended_by: str | None = None     # the same, what ended the flight ("limit" after flying on)
         self._settled = 0
         self._unseen = 0
         self._frame = None
@@ -252,14 +273,17 @@ class Episode:
         self._states = [start.copy()]
         self._observed = [self._noisy(start)]
         self._commands: list[np.ndarray] = []
-        collision, distance, in_view = self._evaluate(start)
+        collision, distance, in_view, clearance, outside = self._evaluate(start)
         self._distances = [distance]
         self._in_view = [in_view]
         self._collisions = [collision]
+        self._speeds = [float(np.linalg.norm(start[frames.VEL]))]
+        self._clearances = [clearance]
+        self._outside = [outside]
         if collision:
             # A start inside an obstacle is an immediate collision, not an error: randomized
             # starts are sampled in bulk and each failure should be counted, not crash a batch.
-            self._finish("collision")
+            self._finish("collision", "collision")
 
     # ------------------------------------------------------------------ queries
     def _noisy(self, state: np.ndarray) -> np.ndarray:
@@ -292,15 +316,19 @@ class Episode:
         c = self.camera
         return np.array([c.fx, c.fy, c.cx, c.cy, c.width, c.height, c.near], dtype=np.float64)
 
-    def _evaluate(self, state: np.ndarray) -> tuple[bool, float, bool]:
+    def _evaluate(self, state: np.ndarray) -> tuple[bool, float, bool, float, bool]:
+        """(collision, distance, in view, clearance, out of bounds) at `state`."""
         flat, fparams = self.field.kernel_arrays()
         collision = np.zeros(1, np.bool_)
         distance = np.zeros(1)
         in_view = np.zeros(1, np.bool_)
+        clearance = np.zeros(1)
+        outside = np.zeros(1, np.bool_)
         _judge_rows(np.ascontiguousarray(state, dtype=np.float64).reshape(1, -1), flat, fparams, self.centroid[None],
                     np.array([self.exclusion_radius]), self._camera_params(), np.array([self.collision_radius]),
-                    np.array([self.los_resolution]), np.array([self.los_clearance]), collision, distance, in_view)
-        return bool(collision[0]), float(distance[0]), bool(in_view[0])
+                    np.array([self.los_resolution]), np.array([self.los_clearance]), collision, distance, in_view,
+                    clearance, outside)
+        return bool(collision[0]), float(distance[0]), bool(in_view[0]), float(clearance[0]), bool(outside[0])
 
     # ------------------------------------------------------------------ API
     @property
@@ -331,7 +359,8 @@ class Episode:
             return self.rng.normal(0.0, self.model_noise_std, size=(n, 3))
         return np.zeros((n, 3))
 
-    def _record(self, x: np.ndarray, u: np.ndarray, collision: bool, distance: float, in_view: bool) -> StepInfo:
+    def _record(self, x: np.ndarray, u: np.ndarray, collision: bool, distance: float, in_view: bool,
+                clearance: float, outside: bool) -> StepInfo:
         """Book the step the compiled kernel computed: logs, settle / sight counters, ending."""
         self._state = x
         self.step_count += 1
@@ -341,19 +370,26 @@ class Episode:
         self._distances.append(distance)
         self._in_view.append(in_view)
         self._collisions.append(collision)
+        self._clearances.append(clearance)
+        self._outside.append(outside)
 
         at_goal = in_view and distance <= self.success_distance
         speed = float(np.linalg.norm(x[frames.VEL]))
+        self._speeds.append(speed)
         self._settled = self._settled + 1 if (at_goal and speed < self.settle_speed) else 0
         self._unseen = 0 if in_view else self._unseen + 1
         if collision:
-            self._finish("collision")
-        elif self.settle_steps is not None and self._settled >= self.settle_steps:
-            self._finish("success")
-        elif self.out_of_sight_steps is not None and self._unseen >= self.out_of_sight_steps:
-            self._finish("out_of_sight")
-        elif self.step_count >= self.max_steps:
-            self._finish(self._final_outcome(at_goal, in_view))
+            # Also after the decision (flying on): the flight ends, the decided outcome stays.
+            self._finish("collision", "collision")
+        elif self._outcome is None:
+            if self.settle_steps is not None and self._settled >= self.settle_steps:
+                self._decide("success", "settled")
+            elif self.out_of_sight_steps is not None and self._unseen >= self.out_of_sight_steps:
+                self._decide("out_of_sight", "out_of_sight")
+            elif self.step_count >= self.max_steps:
+                self._decide(self._final_outcome(at_goal, in_view), "limit")
+        if not self.done and self._outcome is not None and self.step_count >= self.min_steps:
+            self._end(self._decided_by if self.step_count == self._decided_step else "limit")
         return StepInfo(t=self.t, step=self.step_count, collision=collision, distance=distance,
                         target_in_view=in_view, done=self.done, outcome=self._outcome)
 
@@ -363,20 +399,34 @@ class Episode:
             return "success"
         return "timeout" if in_view else "out_of_sight"
 
-    def _finish(self, outcome: str):
+    def _decide(self, outcome: str, by: str):
+        """The outcome is decided (the first decision stands); the flight may still fly on."""
+        if self._outcome is None:
+            self._outcome, self._decided_by, self._decided_step = outcome, by, self.step_count
+
+    def _end(self, by: str):
         self.done = True
-        self._outcome = outcome
+        self._ended_by = by
+
+    def _finish(self, outcome: str, by: str):
+        self._decide(outcome, by)
+        self._end(by)
 
     def declare_arrival(self) -> bool:
         """The policy says it is there: the episode ends now, judged as at its time limit
         (success when inside the success distance with the target in view). Returns whether
-        the declaration was at the target. `declared` / `declared_step` record it."""
+        the declaration was at the target. `declared` / `declared_step` record it. Once the
+        outcome is decided (a flight flying on to `min_steps`), a declaration only ends the flight:
+        `declared` stays False and it returns False."""
         if self.done:
             raise RuntimeError("declare_arrival on an episode that has ended")
+        if self._outcome is not None:
+            self._end("declared")
+            return False
         at_target = bool(self._in_view[-1]) and self._distances[-1] <= self.success_distance
         self.declared = True
         self.declared_step = self.step_count
-        self._finish(self._final_outcome(at_target, bool(self._in_view[-1])))
+        self._finish(self._final_outcome(at_target, bool(self._in_view[-1])), "declared")
         return at_target
 
     @property
@@ -386,7 +436,20 @@ class Episode:
 
     @property
     def final_distance(self) -> float:
-        return self._distances[-1]
+        """Distance at the state that decided the outcome (the last one, until decided)."""
+        return self._distances[self._decided_step if self._decided_step is not None else -1]
+
+    @property
+    def decided_step(self) -> int | None:
+        """The state (steps flown) at which the outcome was decided; None while undecided.
+        Without `min_steps` it is the last state; flying on, the flight has more."""
+        return self._decided_step
+
+    @property
+    def ended_by(self) -> str | None:
+        """What ended the flight: collision | settled | out_of_sight | declared | limit (the step
+        limit, or `min_steps` reached after the decision); None while it flies."""
+        return self._ended_by
 
     @property
     def collided(self) -> bool:
@@ -402,7 +465,29 @@ class Episode:
             distances=np.asarray(self._distances),
             in_view=np.asarray(self._in_view, dtype=bool),
             collisions=np.asarray(self._collisions, dtype=bool),
+            speeds=np.asarray(self._speeds),
+            clearances=np.asarray(self._clearances),
+            out_of_bounds=np.asarray(self._outside, dtype=bool),
         )
+
+    def trace(self) -> dict:
+        """What a judgement after the flight needs (`singer.learn.protocols.judge`): per state k
+        (after k steps, the start included, to the flight's end) the distance to the centroid,
+        whether the target is in view, the yaw error to it (deg, signed: the heading from the
+        drone to the centroid minus the body's yaw, in [-180, 180]; the target is to the left
+        when positive), the clearance, the collision test, out of bounds and the speed; and
+        the flight's own rules: its step limit, success distance, settle rule (0 steps: none)
+        and what ended it."""
+        states = np.asarray(self._states)
+        yaw = frames.quat_to_yaw(states[:, frames.QUAT])
+        bearing = np.arctan2(self.centroid[1] - states[:, 1], self.centroid[0] - states[:, 0])
+        error = bearing - yaw
+        return {"distance_m": np.asarray(self._distances), "in_view": np.asarray(self._in_view, dtype=bool),
+                "yaw_error_deg": np.degrees(np.arctan2(np.sin(error), np.cos(error))),
+                "clearance_m": np.asarray(self._clearances), "collision": np.asarray(self._collisions, dtype=bool),
+                "out_of_bounds": np.asarray(self._outside, dtype=bool), "speed_mps": np.asarray(self._speeds),
+                "end": self._ended_by, "horizon_steps": self.max_steps, "success_distance_m": self.success_distance,
+                "settle_steps": self.settle_steps or 0, "settle_speed_mps": self.settle_speed}
 
 
 def step_batch(episodes: Sequence[Episode], commands) -> list[StepInfo]:
@@ -451,10 +536,13 @@ def _step_group(episodes: list[Episode], commands: np.ndarray) -> list[StepInfo]
     collision = np.empty(b, np.bool_)
     distance = np.empty(b)
     in_view = np.empty(b, np.bool_)
+    clearance = np.empty(b)
+    outside = np.empty(b, np.bool_)
     _advance_rows(states, np.ascontiguousarray(commands), accel, np.ascontiguousarray(disturbances),
                   1.0 / frames.SIM_HZ, n_sub, flat, fparams, np.stack([ep.centroid for ep in episodes]),
                   np.array([ep.exclusion_radius for ep in episodes]), first._camera_params(),
                   np.array([ep.collision_radius for ep in episodes]), np.array([ep.los_resolution for ep in episodes]),
-                  np.array([ep.los_clearance for ep in episodes]), applied, out, collision, distance, in_view)
-    return [ep._record(out[i], applied[i], bool(collision[i]), float(distance[i]), bool(in_view[i]))
-            for i, ep in enumerate(episodes)]
+                  np.array([ep.los_clearance for ep in episodes]), applied, out, collision, distance, in_view,
+                  clearance, outside)
+    return [ep._record(out[i], applied[i], bool(collision[i]), float(distance[i]), bool(in_view[i]),
+                       float(clearance[i]), bool(outside[i])) for i, ep in enumerate(episodes)]

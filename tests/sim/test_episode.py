@@ -243,3 +243,56 @@ def test_step_batch_rejects_bad_input(world):
     with pytest.raises(RuntimeError, match="episode is over"):
         step_batch([eps[0], done], np.stack([HOVER, HOVER]))
     assert eps[0].step_count == 0  # nothing moved when the batch was refused
+
+
+# ---- flying on after the decision (min_steps) and the per-state trace -------------------------
+
+def test_a_settled_flight_flies_on_to_min_steps_with_its_decision_kept(world):
+    start = facing([4.5, 3.2, 1.5], CENTROID)
+    short = make(world, start)
+    run(short)
+    ep = make(world, start, min_steps=33)
+    infos = run(ep)
+    assert len(infos) == 33 and ep.ended_by == "limit"
+    assert ep.outcome == short.outcome == "success" and ep.decided_step == short.decided_step == 20
+    assert infos[19].outcome == "success" and not infos[19].done  # decided, still flying
+    assert ep.final_distance == short.final_distance
+    np.testing.assert_array_equal(ep.log().states[:21], short.log().states)  # the same flight, longer
+    assert short.ended_by == "settled"
+
+
+def test_a_flight_flies_on_past_its_step_limit_and_a_collision_still_ends_it(world):
+    start = facing([1.8, 3.0, 1.5], CENTROID)
+    start[3] = 1.5  # toward the panel, about 0.7 s away
+    ep = make(world, start, max_steps=5, min_steps=40)
+    run(ep)
+    assert ep.decided_step == 5 and ep.outcome in ("out_of_sight", "timeout")
+    assert ep.ended_by == "collision" and ep.step_count < 40  # the panel ends it; the outcome stays
+    trace = ep.trace()
+    assert trace["collision"][-1] and not trace["collision"][:-1].any()
+    assert trace["end"] == "collision" and trace["horizon_steps"] == 5
+
+
+def test_a_declaration_after_the_decision_only_ends_the_flight(world):
+    ep = make(world, facing([1.5, 1.0, 1.5], CENTROID), max_steps=4, min_steps=10)
+    for _ in range(6):
+        ep.step(HOVER)
+    assert not ep.done and ep.outcome == "timeout"
+    assert ep.declare_arrival() is False
+    assert ep.done and not ep.declared and ep.ended_by == "declared" and ep.decided_step == 4
+
+
+def test_the_trace_holds_every_state_and_the_flights_rules(world):
+    scene, field, _ = world
+    ep = make(world, frames.hover_state([4.5, 3.0, 1.5], yaw=np.pi / 2), max_steps=6, settle_steps=None)
+    run(ep)
+    trace = ep.trace()
+    n = ep.step_count + 1
+    for name in ("distance_m", "in_view", "yaw_error_deg", "clearance_m", "collision", "out_of_bounds", "speed_mps"):
+        assert len(trace[name]) == n, name
+    # Facing +y with the target at +x: it lies 90 deg to the right (negative).
+    np.testing.assert_allclose(trace["yaw_error_deg"][0], -90.0, atol=1e-6)
+    np.testing.assert_allclose(trace["clearance_m"], field.clearance(ep.log().states[:, :3]), atol=1e-5)
+    assert np.array_equal(trace["collision"], (trace["clearance_m"] < 0.15) | trace["out_of_bounds"])
+    assert trace["end"] == "limit" and trace["settle_steps"] == 0 and trace["success_distance_m"] == 2.0
+    assert np.array_equal(trace["distance_m"], ep.log().distances)
