@@ -9,7 +9,10 @@ their own starts.
 
 `EpisodeTable` turns flown jobs into the rows of the episodes table: one row per episode,
 with whether the policy declared, where it was, the path it flew, the expert's (RRT*) path
-length from its start, and when the target was first in view.
+length from its start, and when the target was first in view, all as the flight's outcome
+saw it (up to the state that decided it); and the flight's whole per-state trace
+(`singer.learn.protocols.TRACE_COLUMNS`: an evaluation flight flies on after its decision to
+the reference horizon), which the evaluate stage judges under each protocol.
 """
 
 from __future__ import annotations
@@ -20,11 +23,12 @@ from dataclasses import replace
 import numpy as np
 
 from singer.learn.jobs import PolicyJob, job_for
+from singer.learn.protocols import TRACE_COLUMNS, TRACE_LISTS, TRACE_SCALARS
 from singer.learn.world import derive_seed, rng_for
 
 EPISODE_COLUMNS = ("policy", "regime", "perception", "query", "episode", "branch_id", "outcome", "success",
                    "collision", "final_distance_m", "steps", "traj_pos_m", "declared", "declared_at_target",
-                   "ever_at_target", "path_length_m", "shortest_path_m", "first_in_view_s")
+                   "ever_at_target", "path_length_m", "shortest_path_m", "first_in_view_s", *TRACE_COLUMNS)
 
 
 def episode_jobs(base: dict, refs: dict, seen_per_object: int, launches: set, hard: list, seed: int,
@@ -62,7 +66,9 @@ def episode_jobs(base: dict, refs: dict, seen_per_object: int, launches: set, ha
 
 
 def _regime_job(base, ref_entry, branch_id, regime, identity, **fields):
-    return job_for(base, ref_entry, branch_id, identity, regime=regime, randomize_dynamics=False, **fields)
+    # Every evaluation flight keeps its trace, for the protocols that judge it afterwards.
+    return job_for(base, ref_entry, branch_id, identity, regime=regime, randomize_dynamics=False, trace=True,
+                   **fields)
 
 
 def verification_jobs(base: dict, refs: dict, entries: list[dict], seed: int, **fields) -> list[PolicyJob]:
@@ -181,6 +187,7 @@ class EpisodeTable:
     def add(self, name: str, perception: str, jobs: list[PolicyJob], results: list[dict]) -> None:
         rows = self.rows
         for i, (job, res) in enumerate(zip(jobs, results)):
+            steps = int(res["decided_steps"])  # the commands up to the decision; the trace goes on
             rows["policy"].append(name)
             rows["regime"].append(job.regime)
             rows["perception"].append(perception)
@@ -191,14 +198,16 @@ class EpisodeTable:
             rows["success"].append(res["outcome"] == "success")
             rows["collision"].append(res["outcome"] == "collision")
             rows["final_distance_m"].append(float(res["final_distance"]))
-            rows["steps"].append(len(res["times"]))
-            rows["traj_pos_m"].append(np.asarray(res["true_states"])[:, :3].astype(np.float32).reshape(-1).tolist())
+            rows["steps"].append(steps)
+            rows["traj_pos_m"].append(np.asarray(res["true_states"])[:steps, :3].astype(np.float32).reshape(-1).tolist())
             rows["declared"].append(bool(res["declared"]))
             rows["declared_at_target"].append(bool(res["declared"]) and res["outcome"] == "success")
             rows["ever_at_target"].append(bool(res["ever_at_target"]))
             rows["path_length_m"].append(float(res["path_length_m"]))
             rows["shortest_path_m"].append(float(job.extra["shortest_path_m"]))
             rows["first_in_view_s"].append(float(res["first_in_view_s"]))
+            for column in TRACE_COLUMNS:
+                rows[column].append(res[column])
             if job.keep_images:
                 self.logged.append((name, perception, job, res))
 
@@ -210,10 +219,18 @@ class EpisodeTable:
         return seen_success(self.rows["policy"], self.rows["regime"], self.rows["success"], names)
 
     def columns(self) -> dict:
-        """The rows as Arrow-ready columns (float32 distances and trajectories)."""
+        """The rows as Arrow-ready columns (float32 distances and trajectories; the trace's types
+        as `singer.learn.protocols` gives them)."""
         import pyarrow as pa
 
         out = dict(self.rows)
         out["final_distance_m"] = pa.array(out["final_distance_m"], pa.float32())
         out["traj_pos_m"] = pa.array(out["traj_pos_m"], pa.list_(pa.float32()))
+        for name, kind in TRACE_LISTS.items():
+            values = out[name]
+            flat = np.concatenate([np.asarray(v) for v in values]) if values else np.zeros(0)
+            offsets = np.concatenate([[0], np.cumsum([len(v) for v in values])]).astype(np.int32)
+            out[name] = pa.ListArray.from_arrays(pa.array(offsets), pa.array(flat.astype(kind)))
+        for name, kind in TRACE_SCALARS.items():
+            out[name] = pa.array(out[name], getattr(pa, "string" if kind == "string" else kind)())
         return out

@@ -74,6 +74,9 @@ class PolicyJob:
     start: tuple | None = None           # a start state (10,) instead of the reference's first (search starts)
     search_rule: tuple | None = None     # (yaw_rate, direction, confirm_frames): label with the search convention
     arrival_rule: tuple | None = None    # (threshold, consecutive): the policy's declaration ends the episode
+    # An evaluation flight: it flies on after its outcome is decided until the reference horizon
+    # (`reference_steps`) and returns its per-state trace, so any evaluation protocol can judge it.
+    trace: bool = False
     extra: dict = field(default_factory=dict)  # the caller's bookkeeping, carried along
 
     @property
@@ -205,10 +208,31 @@ def step_limit(job: PolicyJob) -> int:
     return int(min(whole, max(n * 1.5, n + 40)))
 
 
+def reference_steps(job: PolicyJob) -> int:
+    """The horizon of the code that made the paper's numbers, in control steps: the branch's
+    own duration t0..tf (the reference's first to last sample, the hover pad included) rounded
+    to whole seconds as FiGS rounds it (numpy's round, half to even). From a search start no
+    branch fixes a duration: the job's own time limit.
+
+    It never exceeds `step_limit` unless `sim.max_time_s` caps that: rounding adds at most
+    0.5 s (10 steps) to the duration and the margin adds at least 40 steps (2 s). A capped
+    flight flies on to it (`episode_for`)."""
+    from singer.sim import frames
+
+    if job.start is not None:
+        return step_limit(job)
+    t = np.asarray(job.ref_t, dtype=np.float64)
+    return int(np.round(t[-1] - t[0])) * frames.CONTROL_HZ
+
+
 def episode_for(job: PolicyJob, scene, field, camera, start, plant):
     """The job's episode: its time limit (the reference's length with a margin, or the whole
     limit from a search start), noise stream and ending rules. A job with an arrival rule ends
-    when its policy declares, so the outside settle ending is off for it."""
+    when its policy declares, so the outside settle ending is off for it. An evaluation job
+    (`trace`) flies on after its decision until the reference horizon, so that horizon's
+    judgement is exact whatever ended the flight before (a settle inside 2 m may precede
+    the reference code's first entry within r1 + 0.3 m, which is 1.9 m around two of the
+    room's targets)."""
     from singer.sim import frames
     from singer.sim.episode import Episode
 
@@ -217,7 +241,8 @@ def episode_for(job: PolicyJob, scene, field, camera, start, plant):
                    params=plant, max_steps=step_limit(job), rng=rng_for(*job.identity, "noise"),
                    sensor_noise_std=float(sim["sensor_noise_std"]), model_noise_std=float(sim["model_noise_std"]),
                    success_distance=float(sim["success_distance_m"]), collision_radius=float(sim["collision_radius_m"]),
-                   settle_steps=None if job.arrival_rule is not None else frames.CONTROL_HZ)
+                   settle_steps=None if job.arrival_rule is not None else frames.CONTROL_HZ,
+                   min_steps=reference_steps(job) if job.trace else 0)
 
 
 def _fly_group(jobs: list[PolicyJob]) -> list[dict]:
@@ -262,19 +287,24 @@ def _fly_group(jobs: list[PolicyJob]) -> list[dict]:
                             references=references, expert_params=plants, expert_executes=executes,
                             keep_images=[job.keep_images for job in jobs],
                             keep_features=[job.keep_features for job in jobs],
-                            search_rule=search_rule, arrival_rule=arrival_rule)
+                            search_rule=search_rule, arrival_rule=arrival_rule,
+                            traces=any(job.trace for job in jobs))
     from singer.policy.arrival import arrival_labels
 
     out = []
-    for log, episode, (mass_factor, thrust_factor) in zip(logs, episodes, factors):
+    for job, log, episode, (mass_factor, thrust_factor) in zip(jobs, logs, episodes, factors):
         arrays = log.arrays()
         arrays.update(outcome=log.outcome, final_distance=log.final_distance, mass_factor=mass_factor,
                       thrust_factor=thrust_factor, declared=log.declared, declared_step=log.declared_step,
                       first_in_view_s=log.first_in_view_s, ever_at_target=log.ever_at_target,
-                      path_length_m=log.path_length_m,
+                      path_length_m=log.path_length_m, decided_steps=log.decided_steps,
                       # What the expert's label would be at every visited state (dagger@verify learns it).
                       arrival_label=arrival_labels(arrays["true_states"], episode.centroid, arrays["state_in_view"],
                                                    episode.success_distance, episode.settle_speed))
+        if job.trace:
+            from singer.learn.protocols import trace_columns
+
+            arrays.update(trace_columns(log.trace, reference_steps(job), float(episode.target.r1)))
         out.append(arrays)
     return out
 

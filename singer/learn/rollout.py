@@ -37,6 +37,11 @@ class PolicyEpisodeLog:
     final_distance: float = float("nan")
     declared: bool = False                              # the policy ended the episode itself
     declared_step: int = -1
+    # Commands flown up to the state that decided the outcome: all of them, unless the episode
+    # flew on (`Episode.min_steps`). first_in_view_s, ever_at_target and path_length_m cover
+    # those states only, so they describe the flight as its outcome saw it.
+    decided_steps: int = 0
+    trace: dict | None = None                           # Episode.trace(), when asked for
 
     # Per-step widths of the arrays every episode has, so one that ends before its first step
     # (a start inside an obstacle) still yields well-shaped, empty arrays.
@@ -104,7 +109,8 @@ def _render_rows(renderer, episodes, true_states: np.ndarray, rows: np.ndarray, 
 
 def fly_policy_batch(episodes, model, backend, queries, *, renderer=None, expert=None, references=None,
                      expert_params=None, expert_executes=None, keep_images=None, keep_features=None,
-                     timings: dict | None = None, arrival_rule=None, search_rule=None) -> list[PolicyEpisodeLog]:
+                     timings: dict | None = None, arrival_rule=None, search_rule=None,
+                     traces: bool = False) -> list[PolicyEpisodeLog]:
     """Fly B episodes in lockstep: per control step one render call for the running drones,
     one heatmap call, one centroid-feature call and one SV-Net forward for the batch, then
     the MPC labels (one warm-started solve per labeled drone) and one compiled step of every
@@ -124,7 +130,8 @@ def fly_policy_batch(episodes, model, backend, queries, *, renderer=None, expert
     search convention: while a row has not confirmed its target (in view for the rule's
     frames in a row; a row that starts with it in view is confirmed at once) the label is the
     hold-and-turn command, afterwards the expert tracks the row's reference with its clock
-    started at the confirmation.
+    started at the confirmation. `traces`: each log carries its episode's per-state trace
+    (`Episode.trace()`), for judging the flight afterwards.
     """
     import time
 
@@ -214,8 +221,9 @@ def fly_policy_batch(episodes, model, backend, queries, *, renderer=None, expert
             declared = set(declaration.update(runtime.last_arrival[rows], rows).tolist())
             if declared:
                 for i in declared:
-                    episodes[i].declare_arrival()
-                    logs[i].declared, logs[i].declared_step = True, int(episodes[i].declared_step)
+                    episodes[i].declare_arrival()  # only ends the flight when its outcome was decided before
+                    if episodes[i].declared:
+                        logs[i].declared, logs[i].declared_step = True, int(episodes[i].declared_step)
                     active[i] = False
                 rows = np.array([i for i in rows if i not in declared], dtype=np.int64)
                 if rows.size == 0:
@@ -277,8 +285,13 @@ def fly_policy_batch(episodes, model, backend, queries, *, renderer=None, expert
         log.final_distance = float(ep.final_distance)
         flown = ep.log()
         log.state_in_view = flown.in_view[:len(log.times)].tolist()
-        seen = np.flatnonzero(flown.in_view)
+        log.decided_steps = int(ep.decided_step)
+        window = slice(0, log.decided_steps + 1)  # the states up to the decision
+        in_view, distances = flown.in_view[window], flown.distances[window]
+        seen = np.flatnonzero(in_view)
         log.first_in_view_s = float(flown.times[seen[0]]) if seen.size else float("nan")
-        log.ever_at_target = bool(np.any(flown.in_view & (flown.distances <= ep.success_distance)))
-        log.path_length_m = float(np.linalg.norm(np.diff(flown.states[:, :3], axis=0), axis=1).sum())
+        log.ever_at_target = bool(np.any(in_view & (distances <= ep.success_distance)))
+        log.path_length_m = float(np.linalg.norm(np.diff(flown.states[window, :3], axis=0), axis=1).sum())
+        if traces:
+            log.trace = ep.trace()
     return logs

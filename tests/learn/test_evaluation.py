@@ -55,10 +55,18 @@ def test_seen_branches_limits_seen_starts_to_each_targets_first_branches():
 
 
 
-def _result(outcome: str, steps: int, declared: bool = False) -> dict:
-    return {"outcome": outcome, "final_distance": 1.5, "times": np.arange(steps) * 0.05,
-            "true_states": np.ones((steps, 10)), "declared": declared, "ever_at_target": outcome == "success",
-            "path_length_m": 2.0, "first_in_view_s": 0.1}
+def _result(outcome: str, steps: int, declared: bool = False, flown_on: int = 0) -> dict:
+    flown = steps + flown_on  # states after the decision: the trace has them, the flight's columns do not
+    return {"outcome": outcome, "final_distance": 1.5, "times": np.arange(flown) * 0.05,
+            "true_states": np.ones((flown, 10)), "declared": declared, "ever_at_target": outcome == "success",
+            "path_length_m": 2.0, "first_in_view_s": 0.1, "decided_steps": steps,
+            "trace_distance_m": np.full(flown + 1, 1.5), "trace_in_view": np.ones(flown + 1, bool),
+            "trace_yaw_error_deg": np.zeros(flown + 1), "trace_clearance_m": np.ones(flown + 1),
+            "trace_collision": np.arange(flown + 1) == flown if outcome == "collision" else np.zeros(flown + 1, bool),
+            "trace_out_of_bounds": np.zeros(flown + 1, bool), "trace_speed_mps": np.zeros(flown + 1),
+            "trace_end": "collision" if outcome == "collision" else "limit", "horizon_steps": steps,
+            "reference_steps": flown, "goal_radius_m": 1.6, "success_distance_m": 2.0, "settle_steps": 20,
+            "settle_speed_mps": 0.2}
 
 
 def test_the_episode_table_has_a_row_per_flight_and_the_seen_success_per_policy():
@@ -69,14 +77,22 @@ def test_the_episode_table_has_a_row_per_flight_and_the_seen_success_per_policy(
     table = EpisodeTable()
     seen = [j for j in jobs if j.regime == "seen"]
     table.add("bc@plain", "learned", seen, [_result("success", 3)] + [_result("collision", 2)] * (len(seen) - 1))
-    table.add("dagger@plain", "learned", jobs[-1:], [_result("success", 4, declared=True)])
+    table.add("dagger@plain", "learned", jobs[-1:], [_result("success", 4, declared=True, flown_on=5)])
     assert len(table) == len(seen) + 1 and tuple(table.rows) == EPISODE_COLUMNS
     assert table.seen_success(["bc@plain", "dagger@plain"]) == {"bc@plain": 1 / len(seen), "dagger@plain": 0.0}
     assert table.rows["declared_at_target"][-1] and table.rows["steps"][:2] == [3, 2]
     columns = pa.table(table.columns())
     assert columns.schema.field("traj_pos_m").type == pa.list_(pa.float32())
     assert columns.column("traj_pos_m")[0].as_py() == [1.0] * 9
+    # A flight that flew on after its decision: its own columns stop at the decision, its trace does not.
+    assert columns.column("steps")[-1].as_py() == 4 and len(columns.column("traj_pos_m")[-1].as_py()) == 4 * 3
+    assert len(columns.column("trace_distance_m")[-1].as_py()) == 4 + 5 + 1
+    assert columns.schema.field("trace_distance_m").type == pa.list_(pa.float64())
+    assert columns.schema.field("trace_clearance_m").type == pa.list_(pa.float32())
+    assert columns.schema.field("trace_in_view").type == pa.list_(pa.bool_())
+    assert columns.schema.field("reference_steps").type == pa.int64()
     assert table.logged == []  # no job kept its frames
+    assert all(j.trace for j in jobs)  # every evaluation flight keeps its trace
 
 
 def test_the_best_policy_is_the_highest_seen_success_and_a_tie_goes_to_the_later_one():

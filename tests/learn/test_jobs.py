@@ -97,3 +97,53 @@ def test_a_declaring_policy_ends_its_own_flight_not_the_settle_rule():
     searching = episode_for(replace(job, start=tuple(start)), scene, field, Camera.scaled(32, 24), start,
                             QuadParams())
     assert searching.max_steps == int(job.sim["max_time_s"] * 20) >= plain.max_steps
+
+
+def test_the_reference_horizon_is_the_branch_duration_rounded_and_fits_in_every_uncapped_flight():
+    """FiGS rounds tf - t0 to whole seconds (numpy: half to even) and flies that many control
+    steps; rounding adds at most 10 steps, the margin at least 40, so only the time cap can
+    make the paper-text limit the shorter one: such a flight flies on (min_steps)."""
+    from dataclasses import replace
+
+    from singer.expert.reference import Reference
+    from singer.learn.jobs import reference_steps, step_limit
+
+    def job_of(samples, max_time_s=1e6):
+        ref = Reference(t=np.arange(samples) * 0.05, x=np.zeros((samples, 10)), u=np.zeros((samples, 4)))
+        sim = {"max_time_s": max_time_s}
+        return rollout_jobs({**base(), "sim": sim}, {0: (0, "q", ref)}, 1, "t", 0, 0, label=False)[0]
+
+    assert reference_steps(job_of(51)) == 40       # 2.5 s rounds to 2 s (half to even)
+    assert reference_steps(job_of(71)) == 80       # 3.5 s rounds to 4 s
+    assert reference_steps(job_of(60)) == 60       # 2.95 s -> 3 s: more than the 59 steps of the reference
+    for samples in range(2, 1200):
+        job = job_of(samples)
+        assert reference_steps(job) <= samples + 9 < step_limit(job)
+    capped = job_of(500, max_time_s=24.0)          # 24.95 s -> 25 s, above the 24 s cap
+    assert reference_steps(capped) == 500 > step_limit(capped) == 480
+    searching = replace(job_of(500, max_time_s=24.0), start=tuple(np.zeros(10)))
+    assert reference_steps(searching) == step_limit(searching) == 480  # no branch duration from a search start
+
+
+def test_an_evaluation_flight_flies_on_to_the_reference_horizon():
+    from dataclasses import replace
+
+    from singer.expert.reference import Reference
+    from singer.learn.jobs import episode_for
+    from singer.sim import frames
+    from singer.sim.camera import Camera
+    from singer.sim.collision import DistanceField
+    from singer.sim.dynamics import QuadParams
+    from singer.sim.room import build_room
+
+    scene = build_room(0, density=0.3)
+    field = DistanceField.from_scene(scene)
+    hover = frames.hover_state(np.asarray(scene.start_regions["seen"]).mean(axis=0))
+    ref = Reference(t=np.arange(41) * 0.05, x=np.tile(hover, (41, 1)), u=np.zeros((41, 4)))
+    sim = {"max_time_s": 12.0, "sensor_noise_std": 0.0, "model_noise_std": 0.0, "success_distance_m": 2.0,
+           "collision_radius_m": 0.15}
+    job = rollout_jobs({**base(), "sim": sim}, {0: (0, "green clock", ref)}, 1, "t", 0, 0, label=False)[0]
+    camera = Camera.scaled(32, 24)
+    assert episode_for(job, scene, field, camera, hover, QuadParams()).min_steps == 0  # training: as before
+    flown = episode_for(replace(job, trace=True), scene, field, camera, hover, QuadParams())
+    assert flown.min_steps == 40 and flown.max_steps == 81
