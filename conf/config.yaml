@@ -133,6 +133,14 @@ evaluate:
                              # selection bias of re-flying the very starts where DAgger failed
   seen_branches: null        # seen starts cycle over each target's first N training branches (null: all); the
                              # scale study sets 12, so runs at 12, 36 and 110 branches fly the same seen starts
+  # How each flight is judged (docs/evaluation.md): `paper_text` (the paper's text: final state within
+  # 2 m with the target in view, the flight's 1.5x limit, ended once settled at the goal) and
+  # `reference` (the code that made the paper's numbers: first entry within r1 + 0.3 m before any
+  # collision, the branch's duration rounded to whole seconds, field of view not enforced). A name or
+  # a mapping (name, horizon, success, collision, fov, radius, radius_plus_m, settle, yaw_limit_deg,
+  # desc); the first is the report's headline. Only `evaluate` reads it, after the flights: adding or
+  # switching one recomputes the tables, never a flight.
+  protocol: [paper_text, reference]
 
 report:
   examples: 4

@@ -15,6 +15,7 @@ from typing import Literal
 
 HeatmapBackend = Literal["similarity", "learned", "clipseg"]  # singer.perception.backend.BACKENDS
 Precision = Literal["auto", "fp32", "bf16"]  # singer.precision.PRECISIONS
+BuiltinProtocol = Literal["paper_text", "reference"]  # singer.learn.protocols.BUILTIN
 
 
 def _ge(bound):
@@ -208,6 +209,22 @@ class IQL:
 
 
 @dataclass
+class Protocol:
+    """`evaluate.protocol[i]` written out: how a flight is judged (singer.learn.protocols)."""
+
+    name: str = field()  # names its columns (success@NAME): a letter, then letters, digits or _
+    horizon: Literal["paper_text", "reference"] = field()  # singer.learn.protocols.HORIZONS
+    success: Literal["final_state", "first_entry"] = field()  # SUCCESS_RULES
+    collision: Literal["any", "before_success"] = field()  # COLLISION_RULES
+    fov: Literal["in_view", "yaw", "none"] = field()  # FOV_RULES
+    radius: Literal["success_distance", "goal_radius"] = field()  # RADII
+    radius_plus_m: float = field(default=0.0, metadata={"ge": 0.0})
+    settle: bool = False  # the window ends at the flight's own settle at the goal
+    yaw_limit_deg: float = field(default=42.5, metadata={"gt": 0.0, "le": 180.0})  # half field of view, fov: yaw
+    desc: str = ""
+
+
+@dataclass
 class Evaluate:
     """`evaluate`: the evaluation protocol."""
 
@@ -217,6 +234,9 @@ class Evaluate:
     mcap_episodes: int = _ge(0)
     oracle_backend: HeatmapBackend = field()
     hard_heldout_per_branch: int = _ge(0)  # fresh starts per hard branch (0: no held-out hard regime)
+    # How the evaluate stage judges every flight: built-in names or mappings; the first is the
+    # report's headline. Read after the flights, so no flight depends on it.
+    protocol: list[BuiltinProtocol | Protocol] = field()
     seen_branches: int | None = field(default=None, metadata={"ge": 1})  # seen starts from each target's first N branches
 
 
@@ -315,12 +335,32 @@ class Config:
         low, high = data["expert"]["altitude_band_m"]
         if low > high:
             problems.append(f"expert.altitude_band_m = [{low}, {high}]: expected low <= high")
+        problems += _protocol_problems(data["evaluate"]["protocol"])
         queries = [str(q) for q in data["evaluate"].get("queries") or []]
         known = _scene_queries(data["scene"]) if queries else None
         if known is not None:
             problems += [f"evaluate.queries: unknown query {q!r}; this scene's targets are "
                          + ", ".join(repr(k) for k in known) for q in queries if q not in known]
         return problems
+
+
+def _protocol_problems(protocols: list) -> list[str]:
+    """Names that cannot name a protocol's columns, or name two protocols."""
+    import re
+
+    if not protocols:
+        return ["evaluate.protocol = []: expected at least one protocol (paper_text, reference or a mapping)"]
+    problems, names = [], []
+    for i, item in enumerate(protocols):
+        name = item if isinstance(item, str) else item["name"]
+        if not re.fullmatch(r"[A-Za-z][A-Za-z0-9_]*", name):
+            problems.append(f"evaluate.protocol[{i}].name = {name!r}: expected a letter, then letters, digits or _ "
+                            "(it names the columns success@NAME)")
+        if name in names:
+            problems.append(f"evaluate.protocol[{i}]: the name {name!r} is taken by evaluate.protocol"
+                            f"[{names.index(name)}]; each protocol names its own columns")
+        names.append(name)
+    return problems
 
 
 def _scene_queries(scene: dict) -> list[str] | None:

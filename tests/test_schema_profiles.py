@@ -135,3 +135,35 @@ def test_queries_of_a_ply_scene_come_from_its_metadata(tmp_path):
     # No readable metadata: the scene stage reports that, so the check stays silent.
     validate_config(compose_config(ROOT / "conf", ["profile=tiny", "scene=ply", "scene.path=/nowhere/s.ply",
                                                    "evaluate.queries=[boxes]"]), Config)
+
+
+@pytest.mark.parametrize("override, message", [
+    ("evaluate.protocol=[paper_text,refrence]",
+     "evaluate.protocol[1] = 'refrence': expected one of 'paper_text', 'reference' or a mapping"),
+    ("evaluate.protocol=[{name:wide,horizon:reference,success:first_entry,collision:before_success,fov:sideways,"
+     "radius:goal_radius}]", "evaluate.protocol[0].fov = 'sideways': expected one of 'in_view', 'yaw', 'none'"),
+    ("evaluate.protocol=[{name:wide,horizon:reference,success:first_entry,collision:before_success,fov:none}]",
+     "evaluate.protocol[0].radius: missing"),
+    ("evaluate.protocol=[{name:wide,horizon:reference,success:first_entry,collision:before_success,fov:none,"
+     "radius:goal_radius,radius_plus:1}]", "evaluate.protocol[0].radius_plus = 1: unknown key"),
+    ("evaluate.protocol=[reference,{name:reference,horizon:reference,success:first_entry,collision:any,fov:none,"
+     "radius:goal_radius}]", "evaluate.protocol[1]: the name 'reference' is taken by evaluate.protocol[0]"),
+    ("evaluate.protocol=[]", "evaluate.protocol = []: expected at least one protocol"),
+])
+def test_a_bad_protocol_is_named_by_its_key_before_any_stage(override, message):
+    from singer.pipeline.errors import PipelineError
+
+    config = compose_config(ROOT / "conf", ["profile=tiny", override])
+    with pytest.raises(PipelineError, match=re.escape(message)) as error:
+        validate_config(config, Config)
+    assert error.value.exit_code == 2
+
+
+def test_a_protocol_written_out_validates_and_resolves():
+    from singer.learn.protocols import resolve
+
+    config = compose_config(ROOT / "conf", ["profile=tiny", "evaluate.protocol=[reference,{name:facing,"
+                                            "horizon:reference,success:first_entry,collision:before_success,fov:yaw,"
+                                            "radius:goal_radius,radius_plus_m:0.3,yaw_limit_deg:42.5}]"])
+    validate_config(config, Config)
+    assert [p.name for p in resolve(config["evaluate"]["protocol"])] == ["reference", "facing"]

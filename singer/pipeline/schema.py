@@ -8,7 +8,8 @@ one line each, by dotted key, value and what was expected::
     config: bc.nosuch = 1: unknown key (bc has: batch_size, epochs, history_epochs, lr, val_fraction)
 
 Supported annotations: int (not bool, not float), float (ints accepted), bool, str, `X | None`,
-other unions, `Literal[...]`, `list[X]`, `tuple[X, ...]`, `tuple[X, Y]`, `dict[str, X]`,
+other unions (a mapping against a union with one dataclass member gets that member's messages),
+`Literal[...]`, `list[X]`, `tuple[X, ...]`, `tuple[X, Y]`, `dict[str, X]`,
 `typing.Any` and nested dataclasses. Bounds come from field metadata, `field(metadata={"ge": 1})`
 with `ge`, `gt`, `le`, `lt`; they apply to every number under the field (list items too). A
 field without a default is required; one with a default may be absent (the default is not
@@ -163,6 +164,11 @@ def _check(value: Any, tp: Any, meta: dict, path: str, problems: list[str]) -> N
         if value is None and type(None) in args:
             return
         members = [a for a in args if a is not type(None)]
+        mappings = [a for a in members if dataclasses.is_dataclass(a)]
+        if isinstance(value, dict) and len(mappings) == 1:
+            # A mapping against `name | Schema`: Schema's own messages, naming the wrong key.
+            _check(value, mappings[0], meta, path, problems)
+            return
         if len(members) == 1:  # `X | None` with a value: X's own (nested, precise) messages
             before = len(problems)
             _check(value, members[0], meta, path, problems)

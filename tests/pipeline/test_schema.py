@@ -293,3 +293,22 @@ def test_the_cli_exits_2_naming_the_key(typed_toy, singer, calls):
     assert proc.returncode == 2, proc.stderr
     assert "model.depth = 0: expected an integer >= 1" in proc.stderr
     assert calls(typed_toy) == []
+
+
+@dataclass
+class Spelled:
+    name: str = field()
+    rate: float = field(metadata={"gt": 0.0})
+
+
+@dataclass
+class Named:
+    entries: list[Literal["a", "b"] | Spelled] = field()
+
+
+def test_a_mapping_against_a_name_or_schema_union_gets_the_schemas_own_messages():
+    validate_config({"entries": ["a", {"name": "x", "rate": 1.0}]}, Named)
+    text = problems({"entries": ["c", {"name": "x", "rate": 0.0, "extra": 1}]}, Named)
+    assert "entries[0] = 'c': expected one of 'a', 'b' or a mapping" in text
+    assert "entries[1].rate = 0.0: expected a number > 0" in text
+    assert "entries[1].extra = 1: unknown key" in text
