@@ -158,8 +158,9 @@ stages:
                     dagger@plain.weights, dagger@plain.config, dagger@centroid.weights, dagger@centroid.config]
     outs: {episodes: episodes.parquet}
 
-  evaluate:  # one episodes table (and the MCAP log) from the evaluation's stages
+  evaluate:  # one episodes table (and the MCAP log) from the evaluation's stages, judged under each protocol
     run: stages.evaluate:run
+    params: [evaluate.protocol]  # read here only: a protocol added or changed re-flies nothing
     deps: [eval_oracle.episodes]
     optional_deps: [eval_bc@*.episodes, eval_dagger@*.episodes, eval_dagger@centroid.mcap, eval_iql@*.episodes,
                     eval_verify.episodes]

@@ -42,3 +42,66 @@ def test_a_parquet_round_trip_merges_to_the_bytes_written_at_once(tmp_path):
     merged = merged_episodes([main, iql])
     pq.write_table(merged, tmp_path / "merged.parquet", compression="zstd")
     assert (tmp_path / "merged.parquet").read_bytes() == (tmp_path / "whole.parquet").read_bytes()
+
+
+def _flown(outcomes):
+    """A flights table (as an eval stage writes it) with hand-made traces: 'success' ends within
+    1.5 m in view, 'collision' hits at its last state after entering 1.5 m."""
+    import numpy as np
+
+    from singer.learn.evaluation import EpisodeTable
+    from singer.learn.protocols import TRACE_COLUMNS
+
+    table = EpisodeTable()
+    rows = table.rows
+    for i, outcome in enumerate(outcomes):
+        n = 30
+        d = np.linspace(4.0, 1.5, n)
+        values = {"policy": "bc@plain", "regime": "seen", "perception": "learned", "query": "q", "episode": i,
+                  "branch_id": i, "outcome": outcome, "success": outcome == "success",
+                  "collision": outcome == "collision", "final_distance_m": float(d[-1]), "steps": n - 1,
+                  "traj_pos_m": [0.0] * 3, "declared": False, "declared_at_target": False, "ever_at_target": True,
+                  "path_length_m": 1.0, "shortest_path_m": 1.0, "first_in_view_s": 0.0,
+                  "trace_distance_m": d, "trace_in_view": np.ones(n, bool), "trace_yaw_error_deg": np.zeros(n),
+                  "trace_clearance_m": np.ones(n), "trace_collision": np.arange(n) == (n - 1 if outcome == "collision"
+                                                                                      else n),
+                  "trace_out_of_bounds": np.zeros(n, bool), "trace_speed_mps": np.ones(n),
+                  "trace_end": "collision" if outcome == "collision" else "limit", "horizon_steps": n - 1,
+                  "reference_steps": n - 1, "goal_radius_m": 1.6, "success_distance_m": 2.0, "settle_steps": 20,
+                  "settle_speed_mps": 0.2}
+        assert set(values) == set(rows) and set(TRACE_COLUMNS) <= set(values)
+        for k, v in values.items():
+            rows[k].append(v)
+    return pa.table(table.columns())
+
+
+def test_the_merged_table_is_judged_under_each_protocol_with_their_definitions_attached():
+    from singer.learn.protocols import BUILTIN
+    from stages.evaluate import judged_episodes, protocols_of
+
+    flights = _flown(["success", "collision"])
+    judged = judged_episodes(merged_episodes([flights]), list(BUILTIN.values()))
+    assert judged.column_names[:flights.num_columns] == flights.column_names
+    assert judged.column("success@paper_text").to_pylist() == judged.column("success").to_pylist() == [True, False]
+    assert judged.column("outcome@reference").to_pylist() == ["success", "success"]  # reached, then crashed
+    assert judged.column("collision@paper_text").to_pylist() == [False, True]
+    assert judged.schema.field("final_distance_m@reference").type == pa.float32()
+    assert all(judged.column("exact@reference").to_pylist())
+    assert [p["name"] for p in protocols_of(judged)] == ["paper_text", "reference"]
+    assert protocols_of(flights) == []
+
+
+def test_no_flying_stage_reads_the_protocols():
+    """A protocol added or switched recomputes evaluate and what reads it, never a flight."""
+    from pathlib import Path
+
+    import yaml
+
+    spec = yaml.safe_load((Path(__file__).resolve().parents[2] / "pipeline.yaml").read_text()
+                          .replace("${variant}", "VARIANT"))["stages"]
+    for name, body in spec.items():
+        params = list(body.get("params", []))
+        for variant in (body.get("foreach") or {}).values() if isinstance(body.get("foreach"), dict) else ():
+            params += (variant or {}).get("params", []) if isinstance(variant, dict) else []
+        reads = [p for p in params if p in ("evaluate", "evaluate.protocol") or p.startswith("evaluate.protocol.")]
+        assert (name == "evaluate") == bool(reads), (name, reads)
