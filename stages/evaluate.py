@@ -20,31 +20,6 @@ from stages.common import ROW_GROUP
 PARTS = (*(f"eval_{n}" for n in TABLE1_POLICIES), *(f"eval_{n}" for n in IQL_POLICIES), f"eval_{VERIFY_POLICY}",
          "eval_verify", "eval_oracle")
 LOGGED = "eval_dagger@centroid"  # the stage whose MCAP log holds the kept flights
-PROTOCOLS_KEY = b"singer.protocols"  # schema metadata: the protocols' definitions (JSON), in order
-
-
-def judged_episodes(table, protocols):
-    """`table` with each flight judged under each protocol (`<column>@<name>` columns, in the
-    protocols' order) and their definitions in the schema metadata under PROTOCOLS_KEY."""
-    import json
-
-    import pyarrow as pa
-
-    from singer.learn.protocols import JUDGED_COLUMNS, judged_columns, traces
-
-    types = {"string": pa.string(), "bool": pa.bool_(), "float32": pa.float32(), "int64": pa.int64()}
-    for name, values in judged_columns(traces(table), protocols).items():
-        table = table.append_column(name, pa.array(values, types[JUDGED_COLUMNS[name.split("@")[0]]]))
-    definitions = json.dumps([p.to_dict() for p in protocols], sort_keys=True, separators=(",", ":"))
-    return table.replace_schema_metadata({**(table.schema.metadata or {}), PROTOCOLS_KEY: definitions.encode()})
-
-
-def protocols_of(table) -> list[dict]:
-    """The protocols' definitions a judged episodes table carries (empty: a table judged by none)."""
-    import json
-
-    raw = (table.schema.metadata or {}).get(PROTOCOLS_KEY)
-    return json.loads(raw) if raw else []
 
 
 def merged_episodes(parts: list):
@@ -65,11 +40,11 @@ def run(ctx):
     import pyarrow.parquet as pq
 
     from singer.io.foxglove import FlightLog
-    from singer.learn.protocols import resolve
+    from singer.learn.protocols import judged_table, resolve
 
     protocols = resolve(ctx.cfg.evaluate.protocol)
     parts = [pq.read_table(ctx.input(f"{stage}.episodes")) for stage in PARTS if ctx.has_input(f"{stage}.episodes")]
-    table = judged_episodes(merged_episodes(parts), protocols)
+    table = judged_table(merged_episodes(parts), protocols)
     pq.write_table(table, ctx.output("episodes"), compression="zstd", row_group_size=ROW_GROUP)
     if ctx.has_input(f"{LOGGED}.mcap"):
         shutil.copyfile(ctx.input(f"{LOGGED}.mcap"), ctx.output("mcap"))

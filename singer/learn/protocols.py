@@ -62,6 +62,7 @@ TRACE_COLUMNS = (*TRACE_LISTS, *TRACE_SCALARS)
 # Per protocol, the judged columns of the evaluate stage's table, named `<column>@<protocol>`.
 JUDGED_COLUMNS = {"outcome": "string", "success": "bool", "collision": "bool", "final_distance_m": "float32",
                   "judged_step": "int64", "exact": "bool"}
+PROTOCOLS_KEY = b"singer.protocols"  # the judged table's schema metadata: the protocols' definitions (JSON)
 
 
 @dataclass(frozen=True)
@@ -299,3 +300,27 @@ def judged_columns(flight_traces: list[Mapping], protocols: Iterable[Protocol]) 
         out["judged_step" + suffix] = [j.step for j in judged]
         out["exact" + suffix] = [j.exact for j in judged]
     return out
+
+
+def judged_table(table, protocols):
+    """A pyarrow episodes table with each flight judged under each protocol: the
+    `<column>@<name>` columns of `judged_columns` appended in the protocols' order, and their
+    definitions in the schema metadata under PROTOCOLS_KEY (`protocol_definitions` reads them)."""
+    import json
+
+    import pyarrow as pa
+
+    protocols = list(protocols)
+    types = {"string": pa.string(), "bool": pa.bool_(), "float32": pa.float32(), "int64": pa.int64()}
+    for name, values in judged_columns(traces(table), protocols).items():
+        table = table.append_column(name, pa.array(values, types[JUDGED_COLUMNS[name.split("@")[0]]]))
+    definitions = json.dumps([p.to_dict() for p in protocols], sort_keys=True, separators=(",", ":"))
+    return table.replace_schema_metadata({**(table.schema.metadata or {}), PROTOCOLS_KEY: definitions.encode()})
+
+
+def protocol_definitions(table) -> list[Protocol]:
+    """The protocols a judged episodes table was judged under, in order (none: not judged)."""
+    import json
+
+    raw = (table.schema.metadata or {}).get(PROTOCOLS_KEY)
+    return [Protocol(**d) for d in json.loads(raw)] if raw else []

@@ -76,19 +76,18 @@ def _flown(outcomes):
 
 
 def test_the_merged_table_is_judged_under_each_protocol_with_their_definitions_attached():
-    from singer.learn.protocols import BUILTIN
-    from stages.evaluate import judged_episodes, protocols_of
+    from singer.learn.protocols import BUILTIN, judged_table, protocol_definitions
 
     flights = _flown(["success", "collision"])
-    judged = judged_episodes(merged_episodes([flights]), list(BUILTIN.values()))
+    judged = judged_table(merged_episodes([flights]), BUILTIN.values())
     assert judged.column_names[:flights.num_columns] == flights.column_names
     assert judged.column("success@paper_text").to_pylist() == judged.column("success").to_pylist() == [True, False]
     assert judged.column("outcome@reference").to_pylist() == ["success", "success"]  # reached, then crashed
     assert judged.column("collision@paper_text").to_pylist() == [False, True]
     assert judged.schema.field("final_distance_m@reference").type == pa.float32()
     assert all(judged.column("exact@reference").to_pylist())
-    assert [p["name"] for p in protocols_of(judged)] == ["paper_text", "reference"]
-    assert protocols_of(flights) == []
+    assert protocol_definitions(judged) == list(BUILTIN.values())
+    assert protocol_definitions(flights) == []
 
 
 def test_no_flying_stage_reads_the_protocols():
