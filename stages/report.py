@@ -59,16 +59,25 @@ def run(ctx):
 
     from singer.report.figures import (plot_failure_examples, plot_heatmap_examples, plot_placeholder,
                                        plot_topdown_trajectories, sample_episodes, standard_figures)
+    from singer.learn.protocols import TRACE_LISTS, protocol_definitions
     from singer.report.markdown import build_report
-    from singer.report.tables import ALL_POLICIES, REGIMES, load_episodes, outcome_breakdown, table1_seen
+    from singer.report.tables import (ALL_POLICIES, REGIMES, Judgement, judged_episodes, load_episodes,
+                                      outcome_breakdown, table1_seen)
 
     paths = world_paths(ctx)
     scene = load_scene(paths["ply"], paths["meta"])
     field = load_field(paths["field"])
     episode_table = read_table(ctx.input("evaluate.episodes"))
     all_episodes = load_episodes(episode_table)  # validated rows for the tables; figures need the trajectories too
-    # The paper's tables and figures see the paper's policies and regimes only.
-    episodes = [r for r in all_episodes if r["policy"] in ALL_POLICIES and r["regime"] in REGIMES]
+
+    def paper(rows):  # the paper's tables and figures see the paper's policies and regimes only
+        return [r for r in rows if r["policy"] in ALL_POLICIES and r["regime"] in REGIMES]
+
+    # Each protocol evaluate judged under; the first is the headline of everything but Tables 1-3.
+    judged = [Judgement(p.name, p.describe(), paper(judged_episodes(episode_table, p.name)),
+                        inexact=episode_table.num_rows - sum(episode_table.column(f"exact@{p.name}").to_pylist()))
+              for p in protocol_definitions(episode_table)]
+    episodes = judged[0].rows if judged else paper(all_episodes)
     # A variant left out of the run (`engine.skip`) has no rounds or curves; its rows are absent.
     rounds = _concat([read_table(ctx.input(f"dagger@{v}.rounds")) for v in ("plain", "centroid")
                       if ctx.has_input(f"dagger@{v}.rounds")])
@@ -109,9 +118,10 @@ def run(ctx):
              f"distractor false-positive rate {_fmt(metrics.get('distractor_fpr'))} over "
              f"{metrics.get('distractor_frames', 0)} distractor-only frames, miss rate {_fmt(metrics.get('miss_rate'))}."]
     text = build_report(episodes=episodes, rounds=rounds, curves=curves, sources=sources,
-                        figures={name: ctx.output(name).name for name in FIGURES}, best_policy=best, notes=notes)
+                        figures={name: ctx.output(name).name for name in FIGURES}, best_policy=best, notes=notes,
+                        protocols=judged)
     text += _limits_section(ctx)
-    flights = episode_table.drop_columns(["traj_pos_m"]).to_pylist()
+    flights = episode_table.drop_columns(["traj_pos_m", *TRACE_LISTS]).to_pylist()
     if any(f["policy"] == "dagger@verify" for f in flights):
         search = sample_episodes(episode_table, policy="dagger@verify", regime="search")
         text += _verification_section(ctx, flights, search, occ, extent, targets, sources)

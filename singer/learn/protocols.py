@@ -107,7 +107,8 @@ class Protocol:
 
     def describe(self) -> str:
         """One line: the rules in words."""
-        horizon = {"paper_text": "the flight's limit (1.5x the reference, at least +40 steps)",
+        horizon = {"paper_text": "the flight's own limit (1.5x the reference's length, at least +40 steps, at most "
+                                 "sim.max_time_s)",
                    "reference": "the branch's duration rounded to whole seconds"}[self.horizon]
         radius = {"success_distance": "the success distance", "goal_radius": "r1"}[self.radius]
         if self.radius_plus_m:

@@ -10,7 +10,7 @@ from __future__ import annotations
 
 import re
 from collections.abc import Mapping, Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import PurePosixPath, PureWindowsPath
 
 from singer.report import tables as T
@@ -470,6 +470,49 @@ def differences_from_paper(episodes, rounds=None, *, best_policy: str,
     return lines
 
 
+def _per_protocol(judged: Sequence[T.Judgement], rows: list[dict], render) -> str:
+    """`render(rows)` once per protocol, each under its name (the episodes' own rows when the
+    run judged under none)."""
+    if not judged:
+        return render(rows)
+    return "\n\n".join(f"**Judged by `{j.name}`**:\n\n{render(j.rows)}" for j in judged)
+
+
+# The (policies, regime) cells the protocols are compared on: the paper tables' rows.
+_COMPARED = ((T.TABLE1_POLICIES, "seen"), ((T.IQL_BASELINE,) + T.IQL_POLICIES, "hard"),
+             ((T.IQL_BASELINE,) + T.IQL_POLICIES, "hard_heldout"), (T.ALL_POLICIES, "unseen"))
+
+
+def protocols_section(judged: Sequence[T.Judgement], perception: str | None) -> Section:
+    """Each protocol's rules, and every paper-table cell judged by each side by side, with the
+    flights whose success two protocols judge differently."""
+    lines = ["Every flight is judged after it flew, under each protocol of `evaluate.protocol` "
+             "(`singer.learn.protocols`); the first is this report's headline: the sections after Table 3 and "
+             "the differences from the paper use it. Tables 1-3 show each protocol.", ""]
+    for j in judged:
+        undecided = f" {j.inexact} flights were cut before its horizon (not exact)." if j.inexact else ""
+        lines.append(f"- `{j.name}`: {j.rules}{undecided}")
+    first = judged[0]
+    headers = ["Policy", "Regime", "Flights"]
+    for j in judged:
+        headers += [f"Success ({j.name})", f"Collision ({j.name})"]
+    headers += [f"Judged differently ({first.name} vs {j.name})" for j in judged[1:]]
+    body = []
+    for policies, regime in _COMPARED:
+        for policy in policies:
+            views = [T._select(j.rows, policy=policy, regime=regime, perception=perception) for j in judged]
+            if not views[0]:
+                continue
+            cells = [_key_cell("policy", policy), regime, str(len(views[0]))]
+            for view in views:
+                s = T.summarize(view)
+                cells += [format_rate(s.success), format_rate(s.collision)]
+            cells += [str(sum(a["success"] != b["success"] for a, b in zip(views[0], v))) for v in views[1:]]
+            body.append(cells)
+    lines += ["", markdown_table(headers, body) if body else f"{NA}: no paper-table flights in this run."]
+    return Section("Evaluation protocols", "\n".join(lines))
+
+
 def _run_summary(rows: list[dict], rounds, curves, sources: Mapping[str, str], notes: Sequence[str],
                  perception: str | None, best_policy: str) -> Section:
     body = [f"Best policy: {_key_cell('policy', best_policy)}. Evaluation heatmaps: "
@@ -517,7 +560,7 @@ def _run_summary(rows: list[dict], rounds, curves, sources: Mapping[str, str], n
 
 def build_report(*, episodes, rounds, curves, sources: Mapping[str, str], figures: Mapping[str, str],
                  best_policy: str, notes: Sequence[str] = (), perception: str | None = None,
-                 iql_baseline: str = T.IQL_BASELINE,
+                 iql_baseline: str = T.IQL_BASELINE, protocols: Sequence[T.Judgement] = (),
                  title: str = "SINGER reproduction: results of this run") -> str:
     """The whole report.md text from one run's tables.
 
@@ -525,7 +568,9 @@ def build_report(*, episodes, rounds, curves, sources: Mapping[str, str], figure
     None or empty for a run without them); sources: artifact name -> sha256, cited under
     each table by name ("episodes", "rounds", "curves" as a word in the name); figures:
     name -> PNG path relative to report.md; best_policy: the policy of Table 2 and the
-    learned-vs-oracle table; notes: free lines the caller adds to the run summary.
+    learned-vs-oracle table; notes: free lines the caller adds to the run summary; protocols:
+    the episodes as each evaluation protocol judged them (`episodes` being the first's), for
+    Tables 1-3 per protocol and the section comparing them.
     """
     if not isinstance(best_policy, str) or not best_policy:
         raise ValueError(f"best_policy must be a policy name such as 'dagger@centroid', got {best_policy!r}")
@@ -537,24 +582,29 @@ def build_report(*, episodes, rounds, curves, sources: Mapping[str, str], figure
     round_rows = T.load_rounds(rounds)
     curve_rows = T.load_curves(curves)
     ep = ["episodes"]
+    judged = [replace(j, rows=T.load_episodes(j.rows)) for j in protocols]
 
     sections = [_run_summary(rows, round_rows, curve_rows, sources, notes, perception, best_policy)]
+    if judged:
+        sections.append(protocols_section(judged, perception))
     sections.append(table_section(
         "Table 1: BC and DAgger variants, seen regime",
         "Success, collision and mean final goal distance per variant on the seen (training-branch) "
         "starts; brackets are Wilson 95% intervals.",
-        metrics_table(T.table1_seen(rows, perception=perception)), sources, ep))
+        _per_protocol(judged, rows, lambda r: metrics_table(T.table1_seen(r, perception=perception))), sources, ep))
     sections.append(table_section(
         f"Table 2: per-object performance of {T.policy_label(best_policy)}",
         f"Seen regime, policy `{best_policy}`.",
-        metrics_table(T.table2_per_object(rows, best_policy, perception=perception)), sources, ep))
+        _per_protocol(judged, rows, lambda r: metrics_table(T.table2_per_object(r, best_policy,
+                                                                                perception=perception))),
+        sources, ep))
     sections.append(table_section(
         "Table 3: offline IQL vs the DAgger baseline on the hard branches",
         f"The hard branches are those where `{iql_baseline}` failed during failure collection.",
-        metrics_table(T.table3_hard(rows, baseline=iql_baseline, perception=perception)), sources, ep,
-        extra=_heldout_text(rows, iql_baseline, perception)
-              + "On the unseen launches (all objects):\n\n"
-              + metrics_table(T.table3_unseen(rows, baseline=iql_baseline, perception=perception))))
+        _per_protocol(judged, rows, lambda r: (
+            metrics_table(T.table3_hard(r, baseline=iql_baseline, perception=perception)) + "\n\n"
+            + _heldout_text(r, iql_baseline, perception) + "On the unseen launches (all objects):\n\n"
+            + metrics_table(T.table3_unseen(r, baseline=iql_baseline, perception=perception)))), sources, ep))
     sections.append(table_section(
         "Unseen launches per variant and object",
         "New start poses, not used in training; each variant's last row pools its objects.",
@@ -584,8 +634,8 @@ def build_report(*, episodes, rounds, curves, sources: Mapping[str, str], figure
     sections.append(Section(
         "Differences from the paper",
         "Each statement is computed from this run's episodes and rounds against the paper's "
-        "reported value. The paper evaluated its own Gaussian-splatting scenes with CLIPSeg "
-        "heatmaps; nothing here is tuned to match it.\n\n" + "\n".join(f"- {d}" for d in diffs)
+        "reported value" + (f", the episodes judged by `{judged[0].name}`" if judged else "") + ". The paper "
+        "evaluated its own Gaussian-splatting scenes with CLIPSeg heatmaps; nothing here is tuned to match it.\n\n" + "\n".join(f"- {d}" for d in diffs)
         + "\n\n" + sources_note(sources, ["episodes", "rounds"])))
     return render_report(title, sections)
 
@@ -594,5 +644,5 @@ __all__ = [
     "NA", "Section", "build_report", "claim_check", "compare_cell", "differences_from_paper",
     "distance_difference", "figures_section", "format_distance", "format_paper", "format_percent",
     "format_rate", "markdown_table", "metrics_table", "outcome_table", "rate_difference",
-    "render_report", "sources_for", "sources_note", "table_section",
+    "protocols_section", "render_report", "sources_for", "sources_note", "table_section",
 ]

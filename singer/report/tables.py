@@ -278,6 +278,39 @@ def load_episodes(episodes) -> list[dict]:
     return rows
 
 
+JUDGED = ("outcome", "success", "collision", "final_distance_m")  # a protocol's columns the tables read
+
+
+def protocol_names(episodes) -> list[str]:
+    """The protocols an episodes table was judged under (its `outcome@<name>` columns), in order."""
+    if isinstance(episodes, pa.Table):
+        columns = episodes.column_names
+    else:
+        episodes = list(episodes or [])
+        columns = list(episodes[0]) if episodes else []
+    return [c.split("@", 1)[1] for c in columns if c.startswith("outcome@")]
+
+
+@dataclass(frozen=True)
+class Judgement:
+    """The episodes as one evaluation protocol judged them: its name, its rules in words, the
+    rows (`judged_episodes`) and how many flights its trace could not decide (`exact@` false)."""
+
+    name: str
+    rules: str
+    rows: list[dict]
+    inexact: int = 0
+
+
+def judged_episodes(episodes, protocol: str) -> list[dict]:
+    """Validated episode rows as `protocol` judged them: outcome, success, collision and
+    final_distance_m from its `<column>@<protocol>` columns (the evaluate stage's), the rest as
+    flown; every table reads them as it reads the flights' own."""
+    own = {f"{c}@{protocol}": c for c in JUDGED}
+    rows = _as_rows(episodes, [c for c in EPISODE_COLUMNS if c not in JUDGED] + list(own), "episodes")
+    return load_episodes([{own.get(k, k): v for k, v in row.items()} for row in rows])
+
+
 def load_rounds(rounds) -> list[dict]:
     """DAgger round rows sorted by (variant, round)."""
     rows = _as_rows(rounds, ROUND_COLUMNS, "rounds")

@@ -102,3 +102,27 @@ class StudyCtx:
 
     def output(self, name):
         return self._dir / name
+
+
+def judged_as(episodes, **protocols):
+    """`episodes` with `<column>@<name>` columns per protocol, as the evaluate stage writes them:
+    each protocol's value is a function (row -> (outcome, distance)) of the flight's own row."""
+    rows = episodes.to_pylist()
+    for name, rule in protocols.items():
+        for row in rows:
+            outcome, distance = rule(row)
+            row.update({f"outcome@{name}": outcome, f"success@{name}": outcome == "success",
+                        f"collision@{name}": outcome == "collision", f"final_distance_m@{name}": float(distance),
+                        f"exact@{name}": True})
+    return pa.Table.from_pylist(rows)
+
+
+def as_flown(row):
+    return row["outcome"], row["final_distance_m"]
+
+
+def reached_then_crashed(row):
+    """The reference code's view of this data: every collision of bc@plain came after the goal."""
+    if row["policy"] == "bc@plain" and row["outcome"] == "collision":
+        return "success", 1.9
+    return row["outcome"], row["final_distance_m"]

@@ -179,3 +179,32 @@ def test_table3_shows_held_out_hard_starts_and_the_selection_bias(rounds, curves
     assert "`iql@full`: 50.0 % on the selection starts, 33.3 % held out (-16.7 pts" in body
     plain = build(make_episodes(SPEC), rounds, curves, sources)
     assert "held-out starts" not in plain  # no held-out rows: no held-out table
+
+
+def test_tables_1_to_3_show_each_protocol_and_a_section_compares_them(episodes, rounds, curves, sources):
+    from report_testdata import as_flown, judged_as, reached_then_crashed
+
+    table = judged_as(episodes, paper_text=as_flown, reference=reached_then_crashed)
+    judged = [T.Judgement("paper_text", "the paper's text.", T.judged_episodes(table, "paper_text")),
+              T.Judgement("reference", "first entry.", T.judged_episodes(table, "reference"), inexact=2)]
+    s = sections(build(judged[0].rows, rounds, curves, sources, protocols=judged))
+    for prefix in ("Table 1", "Table 2", "Table 3"):
+        body = next(v for k, v in s.items() if k.startswith(prefix))
+        assert body.index("**Judged by `paper_text`**") < body.index("**Judged by `reference`**"), prefix
+    t1 = next(v for k, v in s.items() if k.startswith("Table 1"))
+    flown_part, reference_part = t1.split("**Judged by `reference`**")
+    assert "40.0% [11.8, 76.9]" in table_lines(flown_part, "`bc@plain`")[0]
+    assert "60.0%" in table_lines(reference_part, "`bc@plain`")[0]
+    compared = s["Evaluation protocols"]
+    assert "- `reference`: first entry. 2 flights were cut before its horizon (not exact)." in compared
+    (row,) = table_lines(compared, "`bc@plain`")
+    assert row.endswith("| 1 |")  # one flight judged differently
+    assert "Judged differently (paper_text vs reference)" in compared
+    assert "judged by `paper_text`" in s["Differences from the paper"]
+    # Without protocols the report is as before: no protocol section, one table per section.
+    plain = sections(build(episodes, rounds, curves, sources))
+    assert "Evaluation protocols" not in plain and "Judged by" not in md_of(plain)
+
+
+def md_of(s):
+    return "\n".join(s.values())

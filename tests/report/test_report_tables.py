@@ -177,3 +177,19 @@ def test_paper_object_matching():
     assert T.paper_object("red Leaf Blower") == "leafblower"
     assert T.paper_object("cardboard boxes") == "boxes"
     assert T.paper_object("blue chair") is None
+
+
+def test_each_protocols_rows_read_its_own_columns(episodes):
+    from report_testdata import as_flown, judged_as, reached_then_crashed
+
+    table = judged_as(episodes, paper_text=as_flown, reference=reached_then_crashed)
+    assert T.protocol_names(table) == ["paper_text", "reference"] == T.protocol_names(table.to_pylist())
+    assert T.protocol_names(episodes) == []
+    flown, reference = T.judged_episodes(table, "paper_text"), T.judged_episodes(table, "reference")
+    assert flown == T.load_episodes(episodes)
+    bc_flown = by_policy(T.table1_seen(flown))["bc@plain"].summary
+    bc_reference = by_policy(T.table1_seen(reference))["bc@plain"].summary
+    assert (bc_flown.success.count, bc_flown.collision.count) == (2, 1)
+    assert (bc_reference.success.count, bc_reference.collision.count) == (3, 0)
+    with pytest.raises(ValueError, match="outcome@nosuch"):
+        T.judged_episodes(table, "nosuch")
