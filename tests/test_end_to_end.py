@@ -157,6 +157,29 @@ def test_report_tables_hold_numbers_and_figures_are_drawn(tiny_run):
         assert (rgb.min(axis=2) < 0.95).mean() > 0.01, f"{png} is (nearly) all white"
 
 
+def test_every_flight_is_judged_under_each_protocol_and_a_protocol_change_reflies_nothing(tiny_run):
+    """The evaluate stage judges each flight's trace under paper_text and reference: paper_text
+    is the flight's own outcome, both are exact (every trace covers the reference horizon unless
+    it ended on a collision or a declaration), and switching protocols re-flies nothing."""
+    project, _ = tiny_run
+    exported = project / "episodes-judged.parquet"
+    singer(project, "export", "profile=tiny", "evaluate.episodes", str(exported))
+    rows = pq.read_table(exported).drop_columns(["traj_pos_m"]).to_pylist()
+    assert rows
+    for r in rows:
+        states = len(r["trace_distance_m"])
+        assert states >= r["steps"] + 1 and all(len(r[c]) == states for c in r if c.startswith("trace_") and
+                                                 c != "trace_end")
+        assert (r["outcome@paper_text"], r["final_distance_m@paper_text"]) == (r["outcome"], r["final_distance_m"])
+        assert r["judged_step@paper_text"] == r["steps"] and r["exact@paper_text"] and r["exact@reference"]
+        assert r["trace_end"] in ("collision", "declared") or states - 1 >= r["reference_steps"]
+    report = (project / "reports" / "latest" / "report.md").read_text()
+    assert "## Evaluation protocols" in report and report.count("**Judged by `reference`**") == 3
+    plan = json.loads(singer(project, "run", "--dry-run", "profile=tiny", "evaluate.protocol=[reference,paper_text]",
+                             "--json").stdout)
+    assert {r["stage"] for r in plan if r["status"] == "would-run"} == {"evaluate", "report"}
+
+
 def test_rerun_is_cached_and_lineage_reaches_every_upstream_stage(tiny_run):
     project, _ = tiny_run
     again = json.loads(singer(project, "run", "profile=tiny", "--json").stdout)
