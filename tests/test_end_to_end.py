@@ -93,12 +93,12 @@ def test_every_stage_runs_and_writes_its_artifacts(tiny_run):
                   "dagger@verify"):
         assert stage in names
     assert [r["stage"] for r in results if r["status"] != "ran"] == []
-    shown = json.loads(singer(project, "show", "evaluate", "--json").stdout)
+    shown = json.loads(singer(project, "show", "evaluate", "profile=tiny", "--json").stdout)
     episodes = next(o for o in shown["outputs"] if o["name"] == "episodes")
     assert episodes["rows"] > 0 and "outcome" in episodes["columns"]
     # The flight log is the one variant's that declares it (a variant's own `outs`), and evaluate's copy of it.
-    logged = {o["name"]: o for o in json.loads(singer(project, "show", "eval_dagger@centroid", "--json").stdout)["outputs"]}
-    plain = {o["name"] for o in json.loads(singer(project, "show", "eval_dagger@plain", "--json").stdout)["outputs"]}
+    logged = {o["name"]: o for o in json.loads(singer(project, "show", "eval_dagger@centroid", "profile=tiny", "--json").stdout)["outputs"]}
+    plain = {o["name"] for o in json.loads(singer(project, "show", "eval_dagger@plain", "profile=tiny", "--json").stdout)["outputs"]}
     merged = {o["name"]: o for o in shown["outputs"]}
     assert set(logged) == {"episodes", "mcap"} and plain == {"episodes"}
     assert merged["mcap"]["hash"] == logged["mcap"]["hash"] and logged["mcap"]["channels"]
