@@ -33,7 +33,7 @@ def world():
     return scene, field, camera, renderer, backend, model
 
 
-def _episode(world, k: int, max_steps: int = 25, renderer=None):
+def _episode(world, k: int, max_steps: int = 25, renderer=None, min_steps: int = 0):
     scene, field, camera, _, _, _ = world
     target = scene.targets[k % len(scene.targets)]
     region = np.asarray(scene.start_regions["seen"], dtype=np.float64)
@@ -41,7 +41,8 @@ def _episode(world, k: int, max_steps: int = 25, renderer=None):
     position = rng.uniform(region[0], region[1])
     yaw = float(np.arctan2(*(np.asarray(target.centroid) - position)[1::-1]))
     return Episode(scene, target, frames.hover_state(position, yaw), field=field, camera=camera, renderer=renderer,
-                   max_steps=max_steps, rng=np.random.default_rng(k), sensor_noise_std=0.02, model_noise_std=0.1)
+                   max_steps=max_steps, rng=np.random.default_rng(k), sensor_noise_std=0.02, model_noise_std=0.1,
+                   min_steps=min_steps)
 
 
 def _fly(world, ks, max_steps=None):
@@ -235,3 +236,39 @@ def test_finished_rows_leave_the_forwards_without_changing_the_running_ones(worl
     assert rows_compact[:2] == [20, 20] and set(rows_compact[2:]) == {16}
     for a, b in zip(compact, full):
         _same(a, b)
+
+
+def test_a_row_flying_on_after_its_decision_keeps_its_decided_columns_and_its_neighbours_bits(world):
+    """An evaluation flight flies on after its outcome is decided (Episode.min_steps): the log's
+    outcome and the quantities computed over the decided states are the short flight's, the
+    trace goes on, and the other rows fly as they do without it."""
+    scene, _, _, renderer, backend, model = world
+    torch.set_num_threads(1)
+    ks = [0, 1, 2, 3]
+    short = _fly(world, ks, max_steps=[6, 25, 25, 25])
+    episodes = [_episode(world, k, max_steps=6 if k == 0 else 25, min_steps=15 if k == 0 else 0) for k in ks]
+    logs = fly_policy_batch(episodes, model, backend, [e.target.query for e in episodes], renderer=renderer,
+                            traces=True)
+    for k in (1, 2, 3):
+        _same(short[k], logs[k])
+    on, alone = logs[0], short[0]
+    assert on.decided_steps == alone.decided_steps == len(alone.times) == 6
+    assert len(on.times) == 15 or episodes[0].ended_by == "collision"
+    assert len(on.times) > 6 and on.trace["end"] in ("limit", "collision")
+    assert (on.outcome, on.final_distance, on.ever_at_target, on.path_length_m) == (
+        alone.outcome, alone.final_distance, alone.ever_at_target, alone.path_length_m)
+    assert on.first_in_view_s == alone.first_in_view_s or np.isnan(alone.first_in_view_s)
+    np.testing.assert_array_equal(np.asarray(on.true_states)[:6], np.asarray(alone.true_states))
+    assert len(on.trace["distance_m"]) == len(on.times) + 1 and alone.trace is None
+
+
+def test_a_declaration_after_the_decision_ends_the_flight_without_declaring(world):
+    from singer.policy.arrival import ArrivalRule
+
+    scene, _, _, renderer, backend, _ = world
+    ep = _episode(world, 0, max_steps=2, min_steps=10)
+    log = fly_policy_batch([ep], _arrival_model(3.0), backend, [ep.target.query], renderer=renderer,
+                           arrival_rule=ArrivalRule(threshold=0.5, consecutive=4), traces=True)[0]
+    # Decided at its limit (2 steps), flying on when the policy declares on its 4th look.
+    assert not log.declared and log.declared_step == -1 and log.decided_steps == 2
+    assert len(log.times) == 3 and ep.ended_by == "declared" and log.trace["end"] == "declared"
