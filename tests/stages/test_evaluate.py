@@ -94,13 +94,9 @@ def test_no_flying_stage_reads_the_protocols():
     """A protocol added or switched recomputes evaluate and what reads it, never a flight."""
     from pathlib import Path
 
-    import yaml
+    from singer.pipeline.spec import load_spec
 
-    spec = yaml.safe_load((Path(__file__).resolve().parents[2] / "pipeline.yaml").read_text()
-                          .replace("${variant}", "VARIANT"))["stages"]
-    for name, body in spec.items():
-        params = list(body.get("params", []))
-        for variant in (body.get("foreach") or {}).values() if isinstance(body.get("foreach"), dict) else ():
-            params += (variant or {}).get("params", []) if isinstance(variant, dict) else []
-        reads = [p for p in params if p in ("evaluate", "evaluate.protocol") or p.startswith("evaluate.protocol.")]
+    spec = load_spec(Path(__file__).resolve().parents[2], check_imports=False)
+    for name, stage in spec.stages.items():  # variants expanded, each with its own params
+        reads = [p for p in stage.params if p in ("evaluate", "evaluate.protocol") or p.startswith("evaluate.protocol.")]
         assert (name == "evaluate") == bool(reads), (name, reads)
