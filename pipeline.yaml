@@ -80,8 +80,10 @@ stages:
     optional_deps: [eval_bc@*.episodes, eval_dagger@plain.episodes, eval_dagger@centroid.episodes, bc@plain.weights,
       bc@plain.config, bc@centroid.weights, bc@centroid.config, dagger@plain.weights, dagger@plain.config,
       dagger@centroid.weights, dagger@centroid.config]}
-  # one episodes table (and the MCAP log) from the evaluation's stages
-  evaluate: {run: stages.evaluate:run, deps: [eval_oracle.episodes], outs: {episodes: episodes.parquet, mcap: eval.mcap},
+  # one episodes table (and the MCAP log) from the evaluation's stages, judged under each protocol; the
+  # protocols are read here only, so a protocol added or changed re-flies nothing
+  evaluate: {run: stages.evaluate:run, params: [evaluate.protocol], deps: [eval_oracle.episodes],
+    outs: {episodes: episodes.parquet, mcap: eval.mcap},
     optional_deps: [eval_bc@*.episodes, eval_dagger@*.episodes, eval_dagger@centroid.mcap, eval_iql@*.episodes,
       eval_verify.episodes]}
   report: {run: stages.report:run, publish: reports/latest,  # copied there after every run, cached or not
