@@ -11,6 +11,7 @@ aggregate: singer.report.study:aggregate
 publish: reports/study/${name}
 params:
   perception: learned          # the heatmaps the compared flights used (evaluate's eval_backend)
+  protocols: [paper_text, reference]   # every flight judged under each (evaluate.protocol; docs/evaluation.md)
   bootstrap_resamples: 2000
   bootstrap_seed: 0
   comparisons:                 # [A, B, regime]: an exact McNemar test on the starts both flew

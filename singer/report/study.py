@@ -70,7 +70,52 @@ def verdict_line(c: dict) -> str:
 def aggregate(ctx) -> None:
     params = ctx.params
     perception = str(params.get("perception", "learned"))
-    by_member = {m: load_outcomes(ctx.input(m, "evaluate.episodes"), perception) for m in ctx.members}
+    # `protocols`: judge every flight under each (the evaluate stage's `success@NAME` columns);
+    # none: the flights' own `success`, as before the protocols existed.
+    protocols = [str(p) for p in params.get("protocols") or []]
+    judged = []
+    for protocol in protocols or [None]:
+        column = "success" if protocol is None else f"success@{protocol}"
+        by_member = {m: _member_outcomes(ctx, m, perception, column) for m in ctx.members}
+        judged.append(_judge(ctx, params, by_member, protocol))
+    rows = [r for j in judged for r in j["rows"]]
+    comparisons = [c for j in judged for c in j["comparisons"]]
+    claims = [c for j in judged for c in j["claims"]]
+    ctx.output("variants.json").write_text(json.dumps(rows, indent=1, sort_keys=True))
+    ctx.output("comparisons.json").write_text(json.dumps(comparisons, indent=1, sort_keys=True))
+    if claims:
+        ctx.output("claims.json").write_text(json.dumps(claims, indent=1, sort_keys=True))
+    for j in judged:
+        j["figure"] = _figure_name(j["protocol"], first=j is judged[0])
+        _figure(ctx.output(j["figure"]), j["rows"], ctx.members)
+    ctx.output("report.md").write_text(_markdown(ctx, judged, perception))
+    multiple = len(judged) > 1
+    ctx.summary.update(members=len(ctx.members), variants=len(rows), comparisons=len(comparisons),
+                       significant=sum(c["significant"] for c in comparisons),
+                       verdicts=[(f"[{c['protocol']}] " if multiple else "") + verdict_line(c) for c in comparisons])
+    if protocols:
+        ctx.summary["protocols"] = protocols
+
+
+def _member_outcomes(ctx, member: str, perception: str, column: str) -> dict:
+    import pyarrow.parquet as pq
+
+    path = ctx.input(member, "evaluate.episodes")
+    names = pq.read_schema(str(path)).names
+    if column not in names:
+        judged = sorted(n.split("@", 1)[1] for n in names if n.startswith("success@"))
+        raise ValueError(f"study params.protocols: member '{member}''s episodes have no column {column} (judged "
+                         f"under: {', '.join(judged) or 'no protocol'}); add the protocol to evaluate.protocol")
+    return load_outcomes(path, perception, column)
+
+
+def _figure_name(protocol: str | None, first: bool) -> str:
+    return "success_by_seed.png" if first or protocol is None else f"success_by_seed_{protocol}.png"
+
+
+def _judge(ctx, params, by_member: dict, protocol: str | None) -> dict:
+    """Rates, paired comparisons and claims for one outcome column (one protocol)."""
+    tag = {} if protocol is None else {"protocol": protocol}
     variants = sorted({v for outcomes in by_member.values() for v in outcomes},
                       key=lambda v: (REGIMES.index(v[1]) if v[1] in REGIMES else 9, v[0]))
     rows = []
@@ -83,7 +128,7 @@ def aggregate(ctx) -> None:
                             resamples=int(params.get("bootstrap_resamples", 2000)))
         rows.append({"policy": policy, "regime": regime, "per_member": {m: list(v) for m, v in s.per_seed.items()},
                      "pooled": s.pooled, "pooled_ci": [s.pooled_low, s.pooled_high],
-                     "mean": s.mean, "mean_ci": [s.mean_low, s.mean_high]})
+                     "mean": s.mean, "mean_ci": [s.mean_low, s.mean_high], **tag})
     comparisons = []
     for a, b, regime in params.get("comparisons", []):
         oa = {m: by_member[m].get((a, regime), {}) for m in ctx.members}
@@ -97,17 +142,9 @@ def aggregate(ctx) -> None:
                             "b_only": t.b_only, "p_value": t.p_value, "difference": t.difference,
                             "seeds_ahead": verdict.seeds_ahead, "seeds_behind": verdict.seeds_behind,
                             "seeds": verdict.seeds, "significant": verdict.significant,
-                            "sentence": verdict.sentence()})
-    claims = claim_rows(params.get("claims", []), rows, comparisons)
-    ctx.output("variants.json").write_text(json.dumps(rows, indent=1, sort_keys=True))
-    ctx.output("comparisons.json").write_text(json.dumps(comparisons, indent=1, sort_keys=True))
-    if claims:
-        ctx.output("claims.json").write_text(json.dumps(claims, indent=1, sort_keys=True))
-    _figure(ctx.output("success_by_seed.png"), rows, ctx.members)
-    ctx.output("report.md").write_text(_markdown(ctx, rows, comparisons, perception, claims))
-    ctx.summary.update(members=len(ctx.members), variants=len(rows), comparisons=len(comparisons),
-                       significant=sum(c["significant"] for c in comparisons),
-                       verdicts=[verdict_line(c) for c in comparisons])
+                            "sentence": verdict.sentence(), **tag})
+    claims = [{**c, **tag} for c in claim_rows(params.get("claims", []), rows, comparisons)]
+    return {"protocol": protocol, "rows": rows, "comparisons": comparisons, "claims": claims}
 
 
 def paper_success(policy: str, regime: str):
@@ -165,25 +202,53 @@ def claims_markdown(claims: list[dict]) -> list[str]:
     def paper(x):
         return "-" if x is None else _pct(x)
 
-    lines = ["| paper claim (A beats B) | regime | A here % [95 % CI] | B here % [95 % CI] | paper A / B % | "
+    by_protocol = any("protocol" in c for c in claims)
+    first = "| protocol " if by_protocol else ""
+    lines = [f"{first}| paper claim (A beats B) | regime | A here % [95 % CI] | B here % [95 % CI] | paper A / B % | "
              "paired difference | discordant A / B of pairs | p | verdict |",
-             "|---|---|---|---|---|---|---|---|---|"]
-    for c in claims:
-        lines.append(f"| {c['claim']} | {c['regime']} | {rate(c['rate_a'])} | {rate(c['rate_b'])} | "
+             "|---" * (10 if by_protocol else 9) + "|"]
+    # Each claim under every protocol side by side: the claims come protocol by protocol.
+    protocols = list(dict.fromkeys(c.get("protocol") for c in claims))
+    counts: dict = {}
+    order = []
+    for position, c in enumerate(claims):
+        within = counts.get(c.get("protocol"), 0)
+        counts[c.get("protocol")] = within + 1
+        order.append((within, protocols.index(c.get("protocol")), position))
+    for *_, position in sorted(order):
+        c = claims[position]
+        cell = f"| {c.get('protocol', '-')} " if by_protocol else ""
+        lines.append(f"{cell}| {c['claim']} | {c['regime']} | {rate(c['rate_a'])} | {rate(c['rate_b'])} | "
                      f"{paper(c['paper_a'])} / {paper(c['paper_b'])} | {100 * c['difference']:+.1f} pts | "
                      f"{c['a_only']} / {c['b_only']} of {c['pairs']} | {format_p(c['p_value'])} | {c['verdict']} |")
     return lines
 
 
-def _markdown(ctx, rows, comparisons, perception: str, claims: list[dict] | None = None) -> str:
+def _markdown(ctx, judged: list[dict], perception: str) -> str:
     lines = [f"# Study `{ctx.name}`", ""]
     lines.append(f"{len(ctx.members)} members, one store; heatmaps: {perception}. Each member is one run of the pipeline:")
     lines.append("")
     for m in ctx.members:
         lines.append(f"- `{m}`: `{' '.join(ctx.overrides[m]) or '(defaults)'}`")
-    lines += ["", "## Success per variant", "",
-              "Per member: successes / flights. Pooled: all flights with a Wilson 95 % interval. Mean over members: "
-              "a bootstrap 95 % interval that resamples flights within each member.", ""]
+    multiple = len(judged) > 1
+    if multiple:
+        lines += ["", "Every flight is judged under each protocol (`docs/evaluation.md`): "
+                  + ", ".join(f"`{j['protocol']}`" for j in judged) + ". The flights are the same; only the rule "
+                  "that judges them differs, so a protocol's numbers are paired with another's start for start."]
+    for j in judged:
+        level = "##"
+        if multiple:
+            lines += ["", f"## Protocol `{j['protocol']}`"]
+            level = "###"
+        lines += _protocol_markdown(ctx, j, level)
+    return "\n".join(lines)
+
+
+def _protocol_markdown(ctx, judged: dict, level: str) -> list[str]:
+    rows, comparisons, claims = judged["rows"], judged["comparisons"], judged["claims"]
+    lines = ["", f"{level} Success per variant", "",
+             "Per member: successes / flights. Pooled: all flights with a Wilson 95 % interval. Mean over members: "
+             "a bootstrap 95 % interval that resamples flights within each member.", ""]
     header = ["policy", "regime", *ctx.members, "pooled % [95 % CI]", "mean over members % [95 % CI]"]
     lines.append("| " + " | ".join(header) + " |")
     lines.append("|" + "---|" * len(header))
@@ -196,13 +261,13 @@ def _markdown(ctx, rows, comparisons, perception: str, claims: list[dict] | None
         cells.append(f"{_pct(r['mean'])} [{_pct(r['mean_ci'][0])}, {_pct(r['mean_ci'][1])}]")
         lines.append("| " + " | ".join(cells) + " |")
     if claims:
-        lines += ["", "## The paper's claims", "",
+        lines += ["", f"{level} The paper's claims", "",
                   "Each claim is a paired comparison below; it is reproduced only where A is ahead with p < 0.05 "
                   "and in a majority of members. Pooled rates with Wilson 95 % intervals; the paper's rates where "
                   "it reports them (Tables 1 and 3; for `hard_heldout` the paper's hard-branch figure, flown there "
                   "on the selection starts).", ""]
         lines += claims_markdown(claims)
-    lines += ["", "## Paired comparisons", "",
+    lines += ["", f"{level} Paired comparisons", "",
               "Exact McNemar test on the starts both variants flew (pairs within a member). A-only / B-only are the "
               "discordant pairs. A claim is made only when p < 0.05 and A leads in a majority of members.", "",
               "| A | B | regime | pairs | A-only | B-only | paired difference (pts) | p | members ahead / behind |",
@@ -211,10 +276,10 @@ def _markdown(ctx, rows, comparisons, perception: str, claims: list[dict] | None
         lines.append(f"| {c['a']} | {c['b']} | {c['regime']} | {c['pairs']} | {c['a_only']} | {c['b_only']} | "
                      f"{100 * c['difference']:+.1f} | {format_p(c['p_value'])} | "
                      f"{c['seeds_ahead']} / {c['seeds_behind']} of {c['seeds']} |")
-    lines += ["", "## What the tests allow us to say", ""]
+    lines += ["", f"{level} What the tests allow us to say", ""]
     lines += [f"- {c['sentence']}" for c in comparisons] or ["- (no comparisons configured)"]
-    lines += ["", "![success by member](success_by_seed.png)", ""]
-    return "\n".join(lines)
+    lines += ["", f"![success by member]({judged['figure']})", ""]
+    return lines
 
 
 def _figure(path, rows, members) -> None:

@@ -124,3 +124,49 @@ def test_the_papers_rates_come_from_its_tables():
     assert paper_success("bc@centroid", "seen").value == 0.807
     assert paper_success("iql@full", "hard").value == 0.647
     assert paper_success("bc@plain", "unseen") is None
+
+
+def _judged(path, flights, reference):
+    """The episodes table with both protocols' columns: paper_text as the flight's own success,
+    reference as given (one outcome per flight, oracle row excluded)."""
+    _episodes(path, flights)
+    table = pq.read_table(str(path))
+    own = table.column("success").to_pylist()
+    table = table.append_column("success@paper_text", pa.array(own))
+    return pq.write_table(table.append_column("success@reference", pa.array(list(reference) + [True])), str(path)) or path
+
+
+def test_every_protocol_gets_its_rates_comparisons_and_claims(tmp_path):
+    m0 = _member([True] * 7 + [False] * 3, [True, True] + [False] * 8)
+    m1 = _member([True] * 5 + [False] * 5, [True, False, True] + [False] * 6 + [True])
+    # Under the reference rule every BC flight succeeds: the claim turns around.
+    inputs = {m: _judged(tmp_path / f"{m}.parquet", flights, [s for p, _, _, s in flights if p == "dagger"] + [True] * 10)
+              for m, flights in (("m0", m0), ("m1", m1))}
+    claims = [{"claim": "DAgger beats BC", "a": "dagger", "b": "bc", "regime": "seen"}]
+    ctx = StudyCtx(tmp_path, inputs, {"comparisons": [["dagger", "bc", "seen"]], "claims": claims,
+                                      "protocols": ["paper_text", "reference"]})
+    aggregate(ctx)
+    got = {c["protocol"]: c for c in json.loads(ctx.output("claims.json").read_text())}
+    assert got["paper_text"]["reproduced"] and got["reference"]["verdict"].startswith("reversed: bc is ahead")
+    rows = json.loads(ctx.output("variants.json").read_text())
+    assert {(r["policy"], r["protocol"]): r["per_member"]["m0"] for r in rows}[("bc", "reference")] == [10, 10]
+    report = ctx.output("report.md").read_text()
+    assert "## Protocol `paper_text`" in report and "## Protocol `reference`" in report
+    assert ctx.output("success_by_seed.png").is_file() and ctx.output("success_by_seed_reference.png").is_file()
+    assert ctx.summary["protocols"] == ["paper_text", "reference"]
+    assert ctx.summary["verdicts"][0].startswith("[paper_text] dagger beats bc")
+    assert ctx.summary["verdicts"][1].startswith("[reference] bc beats dagger")
+    # The claims table puts each claim's protocols side by side.
+    from singer.report.study import claims_markdown
+
+    table = claims_markdown(json.loads(ctx.output("claims.json").read_text()))
+    assert table[0].startswith("| protocol | paper claim") and table[2].startswith("| paper_text |")
+    assert table[3].startswith("| reference |")
+
+
+def test_a_protocol_the_episodes_were_not_judged_under_is_named(tmp_path):
+    m0 = _member([True] * 10, [False] * 10)
+    inputs = {"m0": _judged(tmp_path / "m0.parquet", m0, [True] * 20)}
+    ctx = StudyCtx(tmp_path, inputs, {"comparisons": [], "protocols": ["facing"]})
+    with pytest.raises(ValueError, match="no column success@facing \\(judged under: paper_text, reference\\)"):
+        aggregate(ctx)
