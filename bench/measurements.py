@@ -21,7 +21,6 @@ import datetime
 import json
 import operator
 import re
-import subprocess
 import sys
 from dataclasses import dataclass
 from pathlib import Path
@@ -88,20 +87,12 @@ def cpu_slug(kind: str) -> str:
 def git_commit(root: Path = ROOT) -> str | None:
     """HEAD, with "-dirty" where tracked files differ from it (the benchmarks' own outputs
     aside: a run writes them), or None outside git."""
-    try:
-        head = subprocess.run(["git", "-C", str(root), "rev-parse", "HEAD"], capture_output=True, text=True,
-                              timeout=30)
-        if head.returncode != 0:
-            return None
-        # --no-optional-locks: never take index.lock, which a concurrent commit may hold.
-        status = subprocess.run(
-            ["git", "--no-optional-locks", "-C", str(root), "status", "--porcelain", "--untracked-files=no",
-             "--", ".", ":(exclude)bench/results", ":(exclude)docs/measurements.md"],
-            capture_output=True, text=True, timeout=60)
-    except (OSError, subprocess.SubprocessError):
+    from singer.pipeline.provenance import git_commit as work_tree
+
+    state = work_tree(root, exclude=[root / "bench" / "results", root / "docs" / "measurements.md"])
+    if state["commit"] is None:
         return None
-    commit = head.stdout.strip()
-    return commit + "-dirty" if status.returncode != 0 or status.stdout.strip() else commit
+    return state["commit"] + ("-dirty" if state["dirty"] else "")
 
 
 def result_path(results_dir: Path, kind: str, topic: str, scratch: bool = False) -> Path:
