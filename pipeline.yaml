@@ -9,7 +9,8 @@ groups:  # lists named once: `$name` in a stage's list of that kind stands for t
     flight_inputs: [$scene, expert.trajectories, expert.launches, $segmenter]  # what each evaluation flies on
   params:
     flight: [sim, rollout, camera, perception, expert.mpc, augment]  # a closed-loop flight
-    table1: [evaluate.queries, evaluate.seen_per_object, evaluate.unseen_per_object, evaluate.seen_branches, $flight]
+    table1: [evaluate.queries, evaluate.seen_per_object, evaluate.unseen_per_object, evaluate.seen_branches,
+      evaluate.seen_start, $flight]
   files:
     clipseg: [perception.clipseg.path]  # CLIPSeg weights folder, when perception=clipseg
 stages:
@@ -32,7 +33,9 @@ stages:
       # beyond the paper: centroid + arrival output + the search demonstrations
       verify: {set: {policy.centroid: true, policy.arrival: true}, deps: [search.samples, search.heatmaps],
         params: [verify.arrival_weight]}}}
-  dagger: {run: stages.dagger:run, params: [dagger, policy, $flight, torch_threads], files: [$clipseg],
+  dagger: {run: stages.dagger:run, files: [$clipseg],
+    # dagger.validation = test_subset validates on the evaluation's own seen starts: hence the evaluate keys
+    params: [dagger, policy, $flight, torch_threads, evaluate.seen_branches, evaluate.seen_start],
     deps: [bc@${variant}.weights, bc@${variant}.config, $scene, expert.trajectories, augment.samples, heatmaps.heatmaps,
       $segmenter], outs: {weights: policy.safetensors, config: policy.json, rounds: rounds.parquet},
     foreach: {plain: {policy.centroid: false}, centroid: {policy.centroid: true},

@@ -106,11 +106,26 @@ dagger:
   lr: 2.0e-5
   rollouts_per_round: 30
   val_rollouts: 15
-  beta: 0.0                  # probability that the expert executes; 0 = pure policy (the paper)
+  beta: 0.0                  # probability that the expert executes; 0 = pure policy (the paper's text)
+  beta_schedule: constant    # off | constant (beta every round) | exponential (beta x beta_decay^(round-1)) | linear
+  beta_decay: 0.92
+  # Which visited states keep their expert label: all (singer) | deviation (the code behind the paper's numbers:
+  # more than annotate_deviation_m / _deg off the reference or within annotate_near_goal_m of the target, none
+  # from the first goal entry on)
+  annotate: all
+  annotate_deviation_m: 0.3
+  annotate_deviation_deg: 15.0
+  annotate_near_goal_m: 5.0
+  # The best-round rollback's starts: disjoint (perturbed training-branch starts no evaluation flies) |
+  # test_subset (the evaluation's own first seen starts, as the reference code likely chose them)
+  validation: disjoint
+  protocol: paper_text       # how validation flights are judged (a built-in protocol, docs/evaluation.md)
+  patience: null             # stop after this many rounds without a better validation (null: every round)
   precision: auto            # as bc.precision
 
 failures:
   max_hard: 17               # hard branches kept (the paper's 17)
+  protocol: paper_text       # what counts as a failure and where an episode ends (a built-in protocol)
 
 iql:
   mode: full                 # full = the whole command head; head = its output layer only
@@ -133,6 +148,8 @@ evaluate:
                              # selection bias of re-flying the very starts where DAgger failed
   seen_branches: null        # seen starts cycle over each target's first N training branches (null: all); the
                              # scale study sets 12, so runs at 12, 36 and 110 branches fly the same seen starts
+  seen_start: perturbed      # perturbed (each start perturbed by its identity) | exact (the branch's first state,
+                             # as the code behind the paper's numbers flew them)
   # How each flight is judged (docs/evaluation.md): `paper_text` (the paper's text: final state within
   # 2 m with the target in view, the flight's 1.5x limit, ended once settled at the goal) and
   # `reference` (the code that made the paper's numbers: first entry within r1 + 0.3 m before any

@@ -182,7 +182,16 @@ class Dagger:
     lr: float = _gt(0.0)
     rollouts_per_round: int = _ge(1)
     val_rollouts: int = _ge(1)
-    beta: float = _fraction()  # a probability
+    beta: float = _fraction()  # a probability (the first round's, under a decaying schedule)
+    beta_schedule: Literal["off", "constant", "exponential", "linear"] = field()  # dagger.BETA_SCHEDULES
+    beta_decay: float = _fraction()  # per round, exponential schedule
+    annotate: Literal["all", "deviation"] = field()  # singer.learn.dagger.ANNOTATE_RULES
+    annotate_deviation_m: float = _ge(0.0)
+    annotate_deviation_deg: float = _ge(0.0)
+    annotate_near_goal_m: float = _ge(0.0)
+    validation: Literal["disjoint", "test_subset"] = field()  # the rollback's starts
+    protocol: BuiltinProtocol = field()  # how validation flights are judged
+    patience: int | None = field(metadata={"ge": 1})  # stop after this many rounds without a new best
     precision: Precision = field()
 
 
@@ -191,6 +200,7 @@ class Failures:
     """`failures`: the hard branches kept for offline RL."""
 
     max_hard: int = _ge(1)  # IQL's offline data comes from these branches
+    protocol: BuiltinProtocol = field()  # what counts as a failure, and where an episode ends
 
 
 @dataclass
@@ -237,6 +247,7 @@ class Evaluate:
     # How the evaluate stage judges every flight: built-in names or mappings; the first is the
     # report's headline. Read after the flights, so no flight depends on it.
     protocol: list[BuiltinProtocol | Protocol] = field()
+    seen_start: Literal["perturbed", "exact"] = field()  # singer.learn.evaluation.SEEN_STARTS
     seen_branches: int | None = field(default=None, metadata={"ge": 1})  # seen starts from each target's first N branches
 
 

@@ -22,28 +22,39 @@ from __future__ import annotations
 import json
 import shutil
 
+import numpy as np
 
 from singer.learn.data import training_streams
 from singer.learn.jobs import references_by_branch, rollout_jobs, search_rollout_jobs
-from stages.common import HeatmapRows, SampleRows, write_table
+from stages.common import HeatmapRows, SampleRows, load_scene, world_paths, write_table
 from stages.flights import fly, job_base
 
 
-def outcome_rates(results: list[dict]) -> tuple[float, float]:
-    n = max(1, len(results))
-    return (sum(r["outcome"] == "success" for r in results) / n, sum(r["outcome"] == "collision" for r in results) / n)
+def outcome_rates(results: list[dict], protocol) -> tuple[float, float]:
+    """Success and collision rates of validation flights judged by `protocol`."""
+    from singer.learn.protocols import judge_flight
+
+    judged = [judge_flight(r, protocol) for r in results]
+    n = max(1, len(judged))
+    return sum(j.success for j in judged) / n, sum(j.collision for j in judged) / n
 
 
-def write_round_data(out_dir, results: list[dict], jobs: list[dict], first_id: int) -> int:
-    """The round's relabeled states as samples + heatmaps tables (the augment/heatmaps schema)."""
+def write_round_data(out_dir, results: list[dict], jobs: list[dict], first_id: int, keep=None) -> int:
+    """The round's relabeled states as samples + heatmaps tables (the augment/heatmaps schema);
+    `keep(job, result)`: which states keep their label (bool per state; None: all)."""
     samples, heatmaps = SampleRows(first_id), HeatmapRows()
     for job, res in zip(jobs, results):
+        mask = None if keep is None else keep(job, res)
+        pick = (lambda a: a) if mask is None else (lambda a: np.asarray(a)[mask])
         ids = samples.add_rollout(branch_id=job.branch_id, rep=-1 - job.identity[3],  # negative: DAgger
-                                  query=job.query, target_id=job.target_id, times=res["times"],
-                                  states=res["states"], history=res["history"], expert_cmd=res["expert_cmds"],
-                                  mass_factor=res["mass_factor"], thrust_factor=res["thrust_factor"],
-                                  images=res["rgb"], arrival=res["arrival_label"])
-        heatmaps.add(ids, res["heatmap"], res["heatmap_turbo"], res["centroid"])
+                                  query=job.query, target_id=job.target_id, times=pick(res["times"]),
+                                  states=pick(res["states"]), history=pick(res["history"]),
+                                  expert_cmd=pick(res["expert_cmds"]), mass_factor=res["mass_factor"],
+                                  thrust_factor=res["thrust_factor"], images=pick(res["rgb"]),
+                                  arrival=pick(res["arrival_label"]))
+        if mask is not None and len(ids):  # the kept states' own control steps, not 0, 1, ...
+            samples.columns["step"][-len(ids):] = [int(i) for i in np.flatnonzero(mask)]
+        heatmaps.add(ids, pick(res["heatmap"]), pick(res["heatmap_turbo"]), pick(res["centroid"]))
     samples.write(out_dir / "samples.parquet")
     heatmaps.write(out_dir / "heatmaps.parquet")
     return samples.next_id - first_id
@@ -53,7 +64,10 @@ def run(ctx):
     import torch
 
     from singer.learn.bc import FrozenVisionCache, resolve_precision, vision_features
-    from singer.learn.dagger import choose_best_round, read_vision_features, retrain_command_head, write_vision_features
+    from singer.learn.dagger import (beta_schedule, choose_best_round, read_vision_features, retrain_command_head,
+                                     write_vision_features)
+    from singer.learn.evaluation import seen_subset_jobs
+    from singer.learn.protocols import BUILTIN, protocol_named
     from singer.learn.data import ParquetSampleStream, read_branch_ids, split_branches
     from singer.policy.io import load_policy, save_policy
 
@@ -86,10 +100,35 @@ def run(ctx):
                                         label=label, **rules, **fields)
         return jobs
 
+    protocol = protocol_named(str(cfg.protocol))
+    judged_by_trace = protocol != BUILTIN["paper_text"]  # a flight's own outcome is paper_text's
+
+    def validation_jobs(base):
+        if str(cfg.validation) == "test_subset":
+            # The reference code's choice: the evaluation's own seen starts (a subset of the test).
+            e = ctx.cfg.evaluate
+            return seen_subset_jobs(base, refs, int(cfg.val_rollouts), ctx.seed, e.seen_branches, str(e.seen_start),
+                                    **rules)
+        return round_jobs(base, int(cfg.val_rollouts), "dagger-val", 0, label=False, trace=judged_by_trace)
+
     def validate(policy_paths, round_index):
         base = job_base(ctx, perception, policy_paths["weights"], policy_paths["config"])
-        jobs = round_jobs(base, int(cfg.val_rollouts), "dagger-val", 0, label=False)
-        return outcome_rates(fly(ctx, jobs, f"round {round_index} validation"))
+        return outcome_rates(fly(ctx, validation_jobs(base), f"round {round_index} validation"), protocol)
+
+    keep = None
+    if str(cfg.annotate) != "all":
+        from singer.learn.dagger import annotation_mask
+
+        scene = load_scene(*(world_paths(ctx)[k] for k in ("ply", "meta")))
+        entry = BUILTIN["reference"].radius_plus_m  # goal entry as the reference code's success radius
+
+        def keep(job, res):
+            target = scene.targets[job.target_id]
+            return annotation_mask(res["times"], res["true_states"], job.ref_t, job.ref_x, target.centroid,
+                                   float(target.r1) + entry, rule=str(cfg.annotate),
+                                   min_deviation_m=float(cfg.annotate_deviation_m),
+                                   min_deviation_deg=float(cfg.annotate_deviation_deg),
+                                   near_goal_m=float(cfg.annotate_near_goal_m))
 
     precision = resolve_precision(str(cfg.precision))
 
@@ -117,10 +156,12 @@ def run(ctx):
 
         def compute(out, r=r, prev=prev, data_dirs=tuple(data_dirs), feature_files=tuple(feature_files)):
             base = job_base(ctx, perception, prev["weights"]["weights"], prev["weights"]["config"])
-            jobs = round_jobs(base, int(cfg.rollouts_per_round), "dagger", r, label=True, beta=float(cfg.beta))
+            beta = beta_schedule(str(cfg.beta_schedule), r, beta0=float(cfg.beta), decay=float(cfg.beta_decay),
+                                 num_rounds=int(cfg.rounds))
+            jobs = round_jobs(base, int(cfg.rollouts_per_round), "dagger", r, label=True, beta=beta)
             results = fly(ctx, jobs, f"round {r} rollouts")
             first_id = prev["samples"] + 10**9 * r  # ids stay unique across rounds (and beside the search demos')
-            added = write_round_data(out, results, jobs, first_id)
+            added = write_round_data(out, results, jobs, first_id, keep)
             samples = base_samples + [d / "samples.parquet" for d in data_dirs] + [out / "samples.parquet"]
             heatmaps = base_heatmaps + [d / "heatmaps.parquet" for d in data_dirs] + [out / "heatmaps.parquet"]
             model = load_policy(prev["weights"]["weights"], prev["weights"]["config"])
@@ -152,6 +193,10 @@ def run(ctx):
         feature_files.append(step_dir / "features.parquet")
         ctx.log.info("round %d: %d samples, validation success %.2f collision %.2f", r, row["samples"],
                      row["val_success"], row["val_collision"])
+        if cfg.patience is not None and r - choose_best_round(rounds) >= int(cfg.patience):
+            ctx.log.info("no round beat round %d in %d rounds (dagger.patience): stopping", choose_best_round(rounds),
+                         int(cfg.patience))
+            break
 
     best = choose_best_round(rounds)
     chosen = rounds[best]["weights"]

@@ -72,6 +72,7 @@ class _Flights:
         self.seen_per_object, self.seen_branches = seen_per_object, seen_branches
         self.mcap_episodes, self.arrival_rule = mcap_episodes, arrival_rule
         self.hard_heldout_per_branch = hard_heldout_per_branch
+        self.seen_start = str(ctx.cfg.evaluate.seen_start) if seen_per_object else "perturbed"
         self.table = EpisodeTable()
         self.kept_images = 0  # flights so far that keep their frames for the MCAP log
 
@@ -81,7 +82,7 @@ class _Flights:
         fields = {"arrival_rule": self.arrival_rule} if name == VERIFY else {}
         jobs = with_reference_lengths(episode_jobs(
             base, ev["refs"], self.seen_per_object, ev["launches"], ev["hard"], ctx.seed, regimes, ev["queries"],
-            self.hard_heldout_per_branch, self.seen_branches, **fields))
+            self.hard_heldout_per_branch, self.seen_branches, self.seen_start, **fields))
         jobs += verification_jobs(base, ev["refs"]["train"], list(verification), ctx.seed, **fields)
         jobs = [replace(job, keep_images=self.kept_images + i < self.mcap_episodes) for i, job in enumerate(jobs)]
         self.kept_images += sum(job.keep_images for job in jobs)

@@ -38,17 +38,42 @@ def step_rewards(in_view: np.ndarray, outcome: str) -> tuple[np.ndarray, np.ndar
     return rewards, terminals
 
 
+PER_STEP = ("times", "in_view", "head_features", "executed_cmds")
+
+
+def judged_episode(result: dict, protocol) -> dict:
+    """A flown episode as `protocol` judges it: its outcome, and its steps cut at the state that
+    decided it (a traced flight flies on to the reference horizon; the reference code's
+    episode ends at the first goal entry or the collision, where eq. 3's terminal reward goes)."""
+    from singer.learn.protocols import judge_flight
+
+    judged = judge_flight(result, protocol)
+    out = dict(result, outcome=judged.outcome)
+    if "trace_end" in result:
+        for name in PER_STEP:
+            if name in out:
+                out[name] = out[name][: judged.step]
+    return out
+
+
 def run(ctx):
+    from singer.learn.protocols import BUILTIN, protocol_named
+
     cfg = ctx.cfg.failures
     refs = references_by_branch(ctx.input("expert.trajectories"))
     base = job_base(ctx, str(ctx.cfg.perception.eval_backend), ctx.input("dagger@centroid.weights"),
                     ctx.input("dagger@centroid.config"))
-    jobs = rollout_jobs(base, refs, len(refs), "failures", ctx.seed, 0, label=False, keep_features=True)
-    pilots = fly(ctx, jobs, "pilot episodes")
+    protocol = protocol_named(str(cfg.protocol))
+    # A flight's own outcome is paper_text's; any other protocol judges the flight's trace.
+    traced = protocol != BUILTIN["paper_text"]
+    jobs = rollout_jobs(base, refs, len(refs), "failures", ctx.seed, 0, label=False, keep_features=True,
+                        trace=traced)
+    pilots = [judged_episode(res, protocol) for res in fly(ctx, jobs, "pilot episodes")]
     failed = [i for i, res in enumerate(pilots) if res["outcome"] != "success"]
     hard = failed[: int(cfg.max_hard)]
     # The expert on the same starts: it executes every step, the policy only observes.
-    experts = fly(ctx, [replace(jobs[i], label=True, beta=1.0) for i in hard], "expert episodes")
+    experts = [judged_episode(res, protocol)
+               for res in fly(ctx, [replace(jobs[i], label=True, beta=1.0) for i in hard], "expert episodes")]
 
     cols = {k: [] for k in ("episode", "source", "branch_id", "query", "step", "reward", "terminal", "outcome")}
     arrays = {"obs": [], "action": [], "next_obs": []}

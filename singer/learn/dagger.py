@@ -16,6 +16,7 @@ from singer.learn.bc import Progress, StreamFactory, train_command
 from singer.policy.svnet import SVNet
 
 BETA_SCHEDULES = ("off", "constant", "exponential", "linear")
+ANNOTATE_RULES = ("all", "deviation")  # label every visited state | the reference code's filter (annotation_mask)
 RETRAIN_EPOCHS = 10
 RETRAIN_LR = 2e-5
 
@@ -67,6 +68,38 @@ def beta_schedule(kind: str = "off", round: int = 1, *, beta0: float = 1.0, deca
     if num_rounds is None or num_rounds < 1:
         raise ValueError("the linear beta schedule needs num_rounds >= 1")
     return float(beta0 * max(0.0, 1.0 - (round - 1) / num_rounds))
+
+
+def annotation_mask(times, true_states, ref_t, ref_x, centroid, entry_radius_m: float, *, rule: str = "all",
+                    min_deviation_m: float = 0.3, min_deviation_deg: float = 15.0,
+                    near_goal_m: float = 5.0) -> np.ndarray:
+    """Which of a rollout's visited states keep their expert label (bool per state).
+
+    `all`: every state (singer's DAgger). `deviation`: the filter of the code that made the
+    paper's numbers: a state is kept where its position is more than `min_deviation_m` from
+    the reference's state at the same time (the reference held at its end), or its attitude
+    more than `min_deviation_deg` from the reference's, or it lies within `near_goal_m` of the
+    target's centroid; and none from the first goal entry (within `entry_radius_m` of the
+    centroid) on. A collision ends the rollout, so nothing after it is ever labelled."""
+    if rule not in ANNOTATE_RULES:
+        raise ValueError(f"unknown annotation rule {rule!r}; choose one of {ANNOTATE_RULES}")
+    times = np.asarray(times, dtype=np.float64)
+    n = len(times)
+    if rule == "all" or n == 0:
+        return np.ones(n, dtype=bool)
+    states = np.asarray(true_states, dtype=np.float64)[:n]
+    ref_t, ref_x = np.asarray(ref_t, dtype=np.float64), np.asarray(ref_x, dtype=np.float64)
+    at = np.clip(np.searchsorted(ref_t, times - 1e-9), 0, len(ref_t) - 1)  # the reference's state at each time
+    ref = ref_x[at]
+    position_dev = np.linalg.norm(states[:, :3] - ref[:, :3], axis=1)
+    dots = np.clip(np.abs(np.sum(states[:, 6:10] * ref[:, 6:10], axis=1)), 0.0, 1.0)
+    attitude_dev = np.degrees(2.0 * np.arccos(dots))
+    to_goal = np.linalg.norm(states[:, :3] - np.asarray(centroid, dtype=np.float64)[None, :3], axis=1)
+    keep = (position_dev > min_deviation_m) | (attitude_dev > min_deviation_deg) | (to_goal <= near_goal_m)
+    entered = np.flatnonzero(to_goal <= entry_radius_m)
+    if entered.size:
+        keep[entered[0]:] = False
+    return keep
 
 
 def expert_executes(beta: float, seed: int, round: int, episode: int, step: int) -> bool:

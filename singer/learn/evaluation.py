@@ -26,6 +26,7 @@ from singer.learn.jobs import PolicyJob, job_for
 from singer.learn.protocols import TRACE_COLUMNS, TRACE_LISTS, TRACE_SCALARS
 from singer.learn.world import derive_seed, rng_for
 
+SEEN_STARTS = ("perturbed", "exact")
 EPISODE_COLUMNS = ("policy", "regime", "perception", "query", "episode", "branch_id", "outcome", "success",
                    "collision", "final_distance_m", "steps", "traj_pos_m", "declared", "declared_at_target",
                    "ever_at_target", "path_length_m", "shortest_path_m", "first_in_view_s", *TRACE_COLUMNS)
@@ -33,23 +34,25 @@ EPISODE_COLUMNS = ("policy", "regime", "perception", "query", "episode", "branch
 
 def episode_jobs(base: dict, refs: dict, seen_per_object: int, launches: set, hard: list, seed: int,
                  regimes=("seen", "unseen", "hard"), queries=None, heldout_per_branch: int = 0,
-                 seen_branches: int | None = None, **fields) -> list[PolicyJob]:
+                 seen_branches: int | None = None, seen_start: str = "perturbed", **fields) -> list[PolicyJob]:
     """The jobs of the paper's regimes. `refs`: {"train": {branch: (target id, query, ref)},
     "unseen": {...}}; `launches`: the unseen branches to fly; `hard`: the failure stage's
     [{branch_id, identity}]. `seen_branches`: the seen starts cycle over each target's first
     that many training branches (by id) instead of all of them, so runs trained on more
-    branches of the same planner tree (nested branch sets) fly the very same seen starts."""
+    branches of the same planner tree (nested branch sets) fly the very same seen starts.
+    `seen_start`: `perturbed` (singer: the branch's first state perturbed by the job's
+    identity) or `exact` (the reference code: the branch's own first state; each flight keeps
+    its identity's noise stream)."""
+    if seen_start not in SEEN_STARTS:
+        raise ValueError(f"unknown seen_start {seen_start!r}; choose one of {SEEN_STARTS}")
     jobs = []
     _job = functools.partial(_regime_job, **fields)
     if "seen" in regimes:
-        by_target: dict[int, list[int]] = {}
-        for b, (tid, _, _) in sorted(refs["train"].items()):
-            by_target.setdefault(tid, []).append(b)
-        for tid, branches in sorted(by_target.items()):
-            branches = branches[: int(seen_branches)] if seen_branches else branches
+        for tid, branches in sorted(_seen_branches(refs["train"], seen_branches).items()):
             for k in range(seen_per_object):
                 b = branches[k % len(branches)]
-                jobs.append(_job(base, refs["train"][b], b, "seen", [seed, "eval-seen", b, k]))
+                jobs.append(_job(base, refs["train"][b], b, "seen", [seed, "eval-seen", b, k],
+                                 perturb=seen_start == "perturbed"))
     if "unseen" in regimes:
         for b in sorted(launches):
             jobs.append(_job(base, refs["unseen"][b], b, "unseen", [seed, "eval-unseen", b], perturb=False))
@@ -63,6 +66,33 @@ def episode_jobs(base: dict, refs: dict, seen_per_object: int, launches: set, ha
             for k in range(int(heldout_per_branch)):
                 jobs.append(_job(base, refs["train"][b], b, "hard_heldout", [seed, "eval-hard-heldout", b, k]))
     return [j for j in jobs if queries is None or j.query in queries]
+
+
+def _seen_branches(train_refs: dict, seen_branches: int | None) -> dict[int, list[int]]:
+    """target id -> the training branches its seen starts cycle over, by id."""
+    by_target: dict[int, list[int]] = {}
+    for b, (tid, _, _) in sorted(train_refs.items()):
+        by_target.setdefault(tid, []).append(b)
+    return {t: bs[: int(seen_branches)] if seen_branches else bs for t, bs in by_target.items()}
+
+
+def seen_subset_jobs(base: dict, train_refs: dict, count: int, seed: int, seen_branches: int | None = None,
+                     seen_start: str = "perturbed", **fields) -> list[PolicyJob]:
+    """`count` of the evaluation's own seen jobs (the same identities, so the same starts and
+    noise streams as `episode_jobs` gives them): each target's first starts, taken round-robin
+    across the targets. They are a subset of the seen regime's jobs whenever
+    `evaluate.seen_per_object` is at least ceil(count / targets) and the seed, `seen_branches`
+    and `seen_start` are the evaluation's: the reference code's way of choosing DAgger's best
+    round on (likely) test starts, which `dagger.validation = test_subset` reproduces."""
+    per_target = _seen_branches(train_refs, seen_branches)
+    if not per_target or count < 1:
+        return []
+    each = -(-int(count) // len(per_target))
+    by_target = {t: episode_jobs(base, {"train": {b: train_refs[b] for b in bs}, "unseen": {}}, each, set(), [], seed,
+                                 ("seen",), seen_branches=None, seen_start=seen_start, **fields)
+                 for t, bs in sorted(per_target.items())}
+    order = [by_target[t][k] for k in range(each) for t in sorted(by_target)]
+    return order[: int(count)]
 
 
 def _regime_job(base, ref_entry, branch_id, regime, identity, **fields):

@@ -254,6 +254,23 @@ def judge(trace: Mapping, protocol: Protocol) -> Outcome:
     return Outcome("out_of_sight" if near.any() else "timeout", stop, float(d[stop]), not cut)
 
 
+def protocol_named(name: str) -> Protocol:
+    """A built-in protocol by name (the training stages' `protocol` settings); unknown: exit 2."""
+    return resolve([name])[0]
+
+
+def judge_flight(result: Mapping, protocol: Protocol) -> Outcome:
+    """A flown result (a `singer.learn.jobs.fly_group` dict) judged by `protocol`: from its trace
+    when it was flown with one (`PolicyJob.trace`). A flight without a trace can only be judged
+    by its own rules, which are `paper_text`'s (its outcome and the step that decided it)."""
+    if "trace_end" in result:
+        return judge(result, protocol)
+    if protocol != BUILTIN["paper_text"]:
+        raise ValueError(f"judge_flight: protocol {protocol.name!r} needs the flight's trace; fly the job with "
+                         "trace=True")
+    return Outcome(str(result["outcome"]), int(result["decided_steps"]), float(result["final_distance"]))
+
+
 def trace_columns(flight_trace: Mapping, reference_steps: int, goal_radius_m: float) -> dict:
     """The episodes table's `TRACE_COLUMNS` of one flight, from `Episode.trace()` and the job's
     reference horizon and target's goal radius."""

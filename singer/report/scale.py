@@ -51,11 +51,35 @@ def member_points(overrides: dict[str, list[str]], x_key: str, stratum_key: str)
     return out
 
 
+def member_arms(overrides: dict[str, list[str]], arms: dict, stratum_key: str) -> dict[str, tuple[float, str]]:
+    """member -> (arm index, stratum) for a study of switches (`params.arms`: name -> the
+    overrides that make that arm; the first arm is the baseline every other is tested against).
+    A member belongs to the arm whose overrides are its own less the stratum's; a member that
+    matches none, or more than one, is bad input."""
+    names = list(arms)
+    wanted = {name: sorted(str(o) for o in arms[name] or []) for name in names}
+    out = {}
+    for member, items in overrides.items():
+        own = sorted(str(o) for o in items if o.partition("=")[0].lstrip("+") != stratum_key)
+        hits = [i for i, name in enumerate(names) if wanted[name] == own]
+        if len(hits) != 1:
+            raise ValueError(f"study params.arms: member '{member}' (overrides {items}, less {stratum_key}) "
+                             + ("matches no arm" if not hits else f"matches arms {[names[i] for i in hits]}")
+                             + f"; arms: {wanted}")
+        out[member] = (float(hits[0]), override_value(items, stratum_key) or "default")
+    return out
+
+
 def _pct(x: float) -> str:
     return f"{100.0 * x:.1f}"
 
 
+_ARM_NAMES: list[str] = []  # set per aggregate call: a switches study names its points by arm
+
+
 def _x_text(x: float) -> str:
+    if _ARM_NAMES:
+        return _ARM_NAMES[int(x)]
     return str(int(x)) if float(x).is_integer() else f"{x:g}"
 
 
@@ -83,6 +107,10 @@ def curve_rows(success: dict, collision: dict, points: dict, *, resamples: int, 
 
 def _verdict_row(verdict, **fields) -> dict:
     t = verdict.test
+    if _ARM_NAMES:  # a switches study: name the points by arm (verdict_line reads these)
+        fields["x_text"] = _x_text(fields["x"])
+        if "x_base" in fields:
+            fields["x_base_text"] = _x_text(fields["x_base"])
     return {**fields, "pairs": t.pairs, "a_only": t.a_only, "b_only": t.b_only, "p_value": t.p_value,
             "difference": t.difference, "seeds_ahead": verdict.seeds_ahead, "seeds_behind": verdict.seeds_behind,
             "seeds": verdict.seeds, "significant": verdict.significant, "sentence": verdict.sentence()}
@@ -128,33 +156,83 @@ def smallest_significant(rows: list[dict], a: str, b: str, regime: str) -> float
 
 
 def aggregate(ctx) -> None:
+    """The curve and tests for the study's points: the values of `params.x` (a scale), or, with
+    `params.arms`, the arms of a study of switches (each tested against the first). With
+    `params.protocols`, everything once per protocol (the episodes' `success@P` columns)."""
     params = ctx.params
     perception = str(params.get("perception", "learned"))
-    x_key, stratum_key = str(params.get("x", "expert.nbranches")), str(params.get("stratum", "seed"))
-    points = member_points({m: ctx.overrides[m] for m in ctx.members}, x_key, stratum_key)
-    success = {m: load_outcomes(ctx.input(m, "evaluate.episodes"), perception) for m in ctx.members}
-    collision = {m: load_outcomes(ctx.input(m, "evaluate.episodes"), perception, "collision") for m in ctx.members}
-    rows = curve_rows(success, collision, points, resamples=int(params.get("bootstrap_resamples", 2000)),
-                      seed=int(params.get("bootstrap_seed", 0)))
-    tests = point_comparisons(success, points, params.get("comparisons", []))
-    tests += trend_comparisons(success, points, params.get("trend", []))
-    ctx.output("curve.json").write_text(json.dumps(rows, indent=1, sort_keys=True))
-    ctx.output("comparisons.json").write_text(json.dumps(tests, indent=1, sort_keys=True))
-    _figure(ctx.output("scale_curve.png"), rows, str(params.get("x_label", x_key)), regime=str(params.get("regime", "seen")))
-    ctx.output("report.md").write_text(_markdown(ctx, rows, tests, points, x_key, perception, stratum_key))
-    ctx.summary.update(members=len(ctx.members), points=sorted({x for x, _ in points.values()}), rows=len(rows),
-                       significant=sum(t["significant"] for t in tests), verdicts=[verdict_line(t) for t in tests])
+    stratum_key = str(params.get("stratum", "seed"))
+    overrides = {m: ctx.overrides[m] for m in ctx.members}
+    arms = params.get("arms")
+    _ARM_NAMES[:] = list(arms) if arms else []
+    try:
+        if arms:
+            x_key = "arm"
+            points = member_arms(overrides, dict(arms), stratum_key)
+        else:
+            x_key = str(params.get("x", "expert.nbranches"))
+            points = member_points(overrides, x_key, stratum_key)
+        protocols = [str(p) for p in params.get("protocols") or []] or [None]
+        judged = []
+        for protocol in protocols:
+            suffix = "" if protocol is None else f"@{protocol}"
+            success = {m: _outcomes(ctx, m, perception, "success" + suffix) for m in ctx.members}
+            collision = {m: _outcomes(ctx, m, perception, "collision" + suffix) for m in ctx.members}
+            tag = {} if protocol is None else {"protocol": protocol}
+            rows = [{**r, **tag} for r in curve_rows(success, collision, points,
+                                                      resamples=int(params.get("bootstrap_resamples", 2000)),
+                                                      seed=int(params.get("bootstrap_seed", 0)))]
+            tests = point_comparisons(success, points, params.get("comparisons", []))
+            tests += trend_comparisons(success, points, params.get("trend", []))
+            judged.append({"protocol": protocol, "rows": rows, "tests": [{**t, **tag} for t in tests],
+                           "figure": "scale_curve.png" if not judged else f"scale_curve_{protocol}.png"})
+        rows = [r for j in judged for r in j["rows"]]
+        tests = [t for j in judged for t in j["tests"]]
+        ctx.output("curve.json").write_text(json.dumps(rows, indent=1, sort_keys=True))
+        ctx.output("comparisons.json").write_text(json.dumps(tests, indent=1, sort_keys=True))
+        for j in judged:
+            _figure(ctx.output(j["figure"]), j["rows"], str(params.get("x_label", x_key)),
+                    regime=str(params.get("regime", "seen")), categorical=bool(arms))
+        ctx.output("report.md").write_text(_markdown(ctx, judged, points, x_key, perception, stratum_key))
+        multiple = len(judged) > 1
+        ctx.summary.update(members=len(ctx.members), points=[_x_text(x) if arms else x for x in sorted({x for x, _ in points.values()})],
+                           rows=len(rows), significant=sum(t["significant"] for t in tests),
+                           verdicts=[(f"[{t['protocol']}] " if multiple else "") + verdict_line(t) for t in tests])
+        if protocols != [None]:
+            ctx.summary["protocols"] = protocols
+    finally:
+        _ARM_NAMES.clear()
 
 
-def _markdown(ctx, rows, tests, points, x_key: str, perception: str, stratum_key: str = "seed") -> str:
+def _outcomes(ctx, member: str, perception: str, column: str) -> dict:
+    import pyarrow.parquet as pq
+
+    path = ctx.input(member, "evaluate.episodes")
+    if column not in pq.read_schema(str(path)).names:
+        raise ValueError(f"study: member '{member}''s episodes have no column {column}; add its protocol to "
+                         "evaluate.protocol (or drop it from the study's params.protocols)")
+    return load_outcomes(path, perception, column)
+
+
+def _markdown(ctx, judged, points, x_key: str, perception: str, stratum_key: str = "seed") -> str:
     xs = sorted({x for x, _ in points.values()})
-    lines = [f"# Scale study `{ctx.name}`", "",
-             f"{len(ctx.members)} members at {len(xs)} values of `{x_key}` ({', '.join(_x_text(x) for x in xs)}); "
-             f"heatmaps: {perception}. Members:", ""]
+    kind = "Study of switches" if _ARM_NAMES else "Scale study"
+    what = f"{len(xs)} arms ({', '.join(_x_text(x) for x in xs)}; each tested against `{_x_text(xs[0])}`)" \
+        if _ARM_NAMES else f"{len(xs)} values of `{x_key}` ({', '.join(_x_text(x) for x in xs)})"
+    lines = [f"# {kind} `{ctx.name}`", "", f"{len(ctx.members)} members at {what}; heatmaps: {perception}. Members:", ""]
     for m in ctx.members:
         lines.append(f"- `{m}` ({x_key} = {_x_text(points[m][0])}, {stratum_key} {points[m][1]}): "
                      f"`{' '.join(ctx.overrides[m])}`")
-    lines += ["", "## Success and collision against the scale", "",
+    for j in judged:
+        if j["protocol"] is not None:
+            lines += ["", f"## Judged under `{j['protocol']}`"]
+        lines += _section(ctx, j["rows"], j["tests"], x_key, stratum_key, j["figure"],
+                          "###" if j["protocol"] is not None else "##")
+    return "\n".join(lines)
+
+
+def _section(ctx, rows, tests, x_key: str, stratum_key: str, figure: str, level: str) -> list[str]:
+    lines = ["", f"{level} Success and collision at each point", "",
               "Pooled over the members at each point, with Wilson 95 % intervals; the mean over members has a bootstrap "
               "95 % interval that resamples flights within each member.", "",
               f"| policy | regime | {x_key} | per member (successes/flights) | success % [95 % CI] | "
@@ -166,7 +244,7 @@ def _markdown(ctx, rows, tests, points, x_key: str, perception: str, stratum_key
                      f"[{_pct(r['success_ci'][0])}, {_pct(r['success_ci'][1])}] | {_pct(r['mean'])} "
                      f"[{_pct(r['mean_ci'][0])}, {_pct(r['mean_ci'][1])}] | {_pct(r['collision'])} "
                      f"[{_pct(r['collision_ci'][0])}, {_pct(r['collision_ci'][1])}] |")
-    lines += ["", "## Paired tests", "",
+    lines += ["", f"{level} Paired tests", "",
               "Exact McNemar on the starts both sides flew, pairs within a member. A claim needs p < 0.05 and the same "
               "direction in a majority of members. Trend rows pair one policy's flights at two points on the same starts.",
               "", f"| A | B | regime | {x_key} | pairs | A-only | B-only | paired difference (pts) | p | members ahead / behind |",
@@ -177,18 +255,18 @@ def _markdown(ctx, rows, tests, points, x_key: str, perception: str, stratum_key
         lines.append(f"| {a} | {b} | {t['regime']} | {_x_text(t['x'])} | {t['pairs']} | {t['a_only']} | {t['b_only']} | "
                      f"{100 * t['difference']:+.1f} | {format_p(t['p_value'])} | "
                      f"{t['seeds_ahead']} / {t['seeds_behind']} of {t['seeds']} |")
-    lines += ["", "## What the tests allow us to say", ""]
+    lines += ["", f"{level} What the tests allow us to say", ""]
     for a, b, regime in ctx.params.get("comparisons", []):
         first = smallest_significant(tests, a, b, regime)
         where = (f"from {x_key} = {_x_text(first)} on (the smallest point where it is significant)" if first is not None
                  else "at none of the points measured")
         lines.append(f"- {a} beats {b} on {regime} {where}.")
     lines += [f"- {x_key} = {_x_text(t['x'])}: {t['sentence']}" for t in tests]
-    lines += ["", "![success and collision against the scale](scale_curve.png)", ""]
-    return "\n".join(lines)
+    lines += ["", f"![success and collision at each point]({figure})", ""]
+    return lines
 
 
-def _figure(path, rows, x_label: str, regime: str) -> None:
+def _figure(path, rows, x_label: str, regime: str, categorical: bool = False) -> None:
     import matplotlib
 
     matplotlib.use("Agg")
@@ -213,7 +291,7 @@ def _figure(path, rows, x_label: str, regime: str) -> None:
                         if n:
                             ax.plot(r["x"], 100 * wins / n, ".", color=color, alpha=0.45, ms=5)
     for ax, what in zip(axes, ("success", "collision")):
-        if xs and min(xs) > 0:
+        if xs and min(xs) > 0 and not categorical:
             ax.set_xscale("log")
         ax.set_xticks(xs, [_x_text(x) for x in xs])
         ax.minorticks_off()

@@ -51,11 +51,12 @@ def verdict_line(c: dict) -> str:
     scale study's point against its smallest) compares a policy with itself at two points."""
     p = format_p(c["p_value"])
     p_text = f"p {p}" if p.startswith("<") else f"p = {p}"
+    x_text = c.get("x_text") or (f"{c['x']:g}" if isinstance(c.get("x"), (int, float)) else None)
     if c.get("kind") == "trend":
-        subject, a, b, where = f"{c['a']}: ", f"{c['x']:g}", f"{c['x_base']:g}", c["regime"]
+        subject, a, b, where = f"{c['a']}: ", x_text, c.get("x_base_text") or f"{c['x_base']:g}", c["regime"]
     else:
         subject, a, b = "", c["a"], c["b"]
-        where = c["regime"] + (f" at {c['x']:g}" if isinstance(c.get("x"), (int, float)) else "")
+        where = c["regime"] + (f" at {x_text}" if x_text else "")
     if not c["significant"]:
         return (f"{subject}{a} vs {b} ({where}): no significant difference "
                 f"({c['a_only']} vs {c['b_only']} of {c['pairs']}, {p_text})")

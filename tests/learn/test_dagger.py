@@ -103,3 +103,42 @@ def test_stored_vision_features_serve_a_retrain_without_images(tmp_path):
     with pytest.raises(ValueError, match="another model"):
         retrain_command_head(model, factory(train, True, False), factory(val, False, False), epochs=1,
                              vision_cache=FrozenVisionCache(other))
+
+
+def _reference(n=40):
+    """A straight reference along +x at 1 m/s, 20 Hz, level attitude."""
+    from singer.sim import frames
+
+    t = np.arange(n) / 20.0
+    x = np.stack([frames.hover_state([0.05 * k, 0.0, 1.2]) for k in range(n)])
+    return t, x
+
+
+def test_the_deviation_filter_keeps_off_reference_and_near_goal_states_until_goal_entry():
+    from singer.learn.dagger import annotation_mask
+    from singer.sim import frames
+
+    ref_t, ref_x = _reference()
+    states = ref_x.copy()
+    states[5, 1] = 0.31                                   # 0.31 m off the reference: kept
+    states[6, 1] = 0.29                                   # within 0.3 m: dropped
+    states[7, 6:10] = frames.yaw_to_quat(np.radians(16))  # 16 deg off: kept
+    states[8, 6:10] = frames.yaw_to_quat(np.radians(14))  # 14 deg: dropped
+    far_goal = np.array([100.0, 0.0, 1.2])
+    keep = annotation_mask(ref_t, states, ref_t, ref_x, far_goal, 2.0, rule="deviation")
+    assert np.flatnonzero(keep).tolist() == [5, 7]
+    assert annotation_mask(ref_t, states, ref_t, ref_x, far_goal, 2.0, rule="all").all()
+    # A goal 6 m down the line: states within 5 m kept (from x = 1 m), none from the first entry
+    # within 4.2 m (x = 1.8 m) on.
+    goal = np.array([6.0, 0.0, 1.2])
+    keep = annotation_mask(ref_t, states, ref_t, ref_x, goal, 4.2, rule="deviation")
+    to_goal = np.linalg.norm(states[:, :3] - goal, axis=1)
+    entry = int(np.flatnonzero(to_goal <= 4.2)[0])
+    assert 20 < entry < len(ref_t) - 1 and keep[20:entry].all() and not keep[entry:].any()
+    assert keep[:entry].tolist() == [bool(d <= 5.0) or k in (5, 7) for k, d in enumerate(to_goal[:entry])]
+    # Times past the reference's end compare with its last state.
+    late = annotation_mask(ref_t[-1] + np.arange(3) / 20.0, np.repeat(ref_x[-1:], 3, axis=0), ref_t, ref_x, far_goal,
+                           2.0, rule="deviation")
+    assert not late.any()
+    with pytest.raises(ValueError, match="annotation rule"):
+        annotation_mask(ref_t, states, ref_t, ref_x, goal, 1.9, rule="some")

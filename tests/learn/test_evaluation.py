@@ -104,3 +104,36 @@ def test_the_best_policy_is_the_highest_seen_success_and_a_tie_goes_to_the_later
     assert best_policy(rates, ["bc@plain", "dagger@plain", "bc@centroid"]) == "bc@plain"
     assert best_policy({"a": 0.5, "b": 0.5, "c": 0.25}, ["a", "b", "c"]) == "b"
     assert best_policy({}, []) is None
+
+
+def test_exact_seen_starts_fly_the_branch_first_state_with_the_same_identities():
+    perturbed = episode_jobs(BASE, REFS, 4, set(), [], 0, regimes=("seen",))
+    exact = episode_jobs(BASE, REFS, 4, set(), [], 0, regimes=("seen",), seen_start="exact")
+    assert [j.identity for j in exact] == [j.identity for j in perturbed]
+    assert [j.branch_id for j in exact] == [j.branch_id for j in perturbed]
+    for job in exact:
+        start, mass, thrust = start_state(job)
+        np.testing.assert_array_equal(start, Ref.x[0])
+        assert (mass, thrust) == (1.0, 1.0)
+    assert not any(np.array_equal(start_state(j)[0], Ref.x[0]) for j in perturbed)
+    try:
+        episode_jobs(BASE, REFS, 1, set(), [], 0, regimes=("seen",), seen_start="jittered")
+    except ValueError as e:
+        assert "seen_start" in str(e)
+    else:
+        raise AssertionError("an unknown seen_start must be refused")
+
+
+def test_the_validation_subset_is_the_evaluations_own_first_seen_starts():
+    from singer.learn.evaluation import seen_subset_jobs
+
+    evaluation = episode_jobs(BASE, REFS, 5, set(), [], 7, regimes=("seen",), seen_branches=2, seen_start="exact")
+    subset = seen_subset_jobs(BASE, REFS["train"], 3, 7, seen_branches=2, seen_start="exact")
+    by_identity = {j.identity: j for j in evaluation}
+    assert len(subset) == 3 and all(j.identity in by_identity for j in subset)
+    for job in subset:
+        twin = by_identity[job.identity]
+        assert (job.branch_id, job.perturb, job.trace) == (twin.branch_id, twin.perturb, twin.trace)
+    assert [j.target_id for j in subset] == [0, 1, 0]  # round-robin over the targets
+    assert [j.identity[3] for j in subset] == [0, 0, 1]  # each target's first starts
+    assert seen_subset_jobs(BASE, REFS["train"], 0, 7) == []

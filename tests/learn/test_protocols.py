@@ -284,3 +284,19 @@ def test_random_flights_are_judged_the_same_with_and_without_the_early_endings(w
     horizon, reference_steps = int(rng.integers(30, 120)), int(rng.integers(20, 120))
     ev, flown, full = _fly_both(world, start, commands, horizon=horizon, reference_steps=reference_steps)
     _check_exact(ev, flown, full)
+
+
+def test_a_flight_is_judged_by_its_trace_and_one_without_can_only_be_paper_text():
+    from singer.learn.protocols import judge_flight, protocol_named
+
+    distance = np.linspace(5.0, 1.0, 21)
+    crashed = _trace(distance, collision=_at(21, 20), end="collision")
+    assert judge_flight(crashed, protocol_named("reference")).outcome == "success"  # entered before the crash
+    assert judge_flight(crashed, protocol_named("paper_text")).outcome == "collision"
+    untraced = {"outcome": "timeout", "decided_steps": 30, "final_distance": 2.5}
+    assert judge_flight(untraced, BUILTIN["paper_text"]) == Outcome("timeout", 30, 2.5)
+    with pytest.raises(ValueError, match="needs the flight's trace"):
+        judge_flight(untraced, BUILTIN["reference"])
+    with pytest.raises(ValueError, match="unknown protocol") as error:
+        protocol_named("lenient")
+    assert error.value.exit_code == 2

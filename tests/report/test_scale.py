@@ -88,3 +88,53 @@ def test_no_significant_point_is_said_plainly(tmp_path):
     ctx = StudyCtx(tmp_path, inputs, {"comparisons": [["bc@centroid", "bc@plain", "seen"]]}, overrides)
     aggregate(ctx)
     assert "bc@centroid beats bc@plain on seen at none of the points measured" in ctx.output("report.md").read_text()
+
+
+def _judged_episodes(path, flights):
+    """flights: [(policy, regime, branch_id, {protocol: success})]; a failure is a timeout."""
+    cols = {k: [] for k in ("policy", "regime", "perception", "branch_id", "success", "collision",
+                            "success@paper_text", "collision@paper_text", "success@reference", "collision@reference")}
+    for policy, regime, branch, judged in flights:
+        for key, value in (("policy", policy), ("regime", regime), ("perception", "learned"), ("branch_id", branch),
+                           ("success", judged["paper_text"]), ("collision", False)):
+            cols[key].append(value)
+        for protocol in ("paper_text", "reference"):
+            cols[f"success@{protocol}"].append(judged[protocol])
+            cols[f"collision@{protocol}"].append(False)
+    pq.write_table(pa.table(cols), str(path))
+    return path
+
+
+def test_a_study_of_switches_tests_each_arm_against_the_first_under_each_protocol(tmp_path):
+    from singer.report.scale import member_arms
+
+    arms = {"ours": [], "subset": ["dagger.validation=test_subset"]}
+    # Under paper_text the subset arm wins 6 more of 10 starts in each seed; under reference none.
+    design = {"ours_s0": ([], 0, 2), "ours_s1": ([], 1, 2),
+              "sub_s0": (["dagger.validation=test_subset"], 0, 8), "sub_s1": (["dagger.validation=test_subset"], 1, 8)}
+    inputs, overrides = {}, {}
+    for member, (extra, seed, wins) in design.items():
+        flights = [("dagger@centroid", "seen", b, {"paper_text": b < wins, "reference": b < 5}) for b in range(10)]
+        inputs[member] = _judged_episodes(tmp_path / f"{member}.parquet", flights)
+        overrides[member] = [f"seed={seed}", *extra]
+    params = {"arms": arms, "stratum": "seed", "protocols": ["paper_text", "reference"],
+              "trend": [["dagger@centroid", "seen"]], "bootstrap_resamples": 200}
+    ctx = StudyCtx(tmp_path, inputs, params, overrides, name="selection")
+    aggregate(ctx)
+    tests = json.loads(ctx.output("comparisons.json").read_text())
+    by_protocol = {t["protocol"]: t for t in tests}
+    paper, reference = by_protocol["paper_text"], by_protocol["reference"]
+    assert (paper["x_text"], paper["x_base_text"], paper["a_only"], paper["b_only"]) == ("subset", "ours", 12, 0)
+    assert paper["significant"]
+    assert (reference["a_only"], reference["b_only"], reference["significant"]) == (0, 0, False)
+    assert ctx.summary["points"] == ["ours", "subset"] and ctx.summary["protocols"] == ["paper_text", "reference"]
+    assert any(v.startswith("[paper_text] dagger@centroid: subset beats ours") for v in ctx.summary["verdicts"])
+    text = ctx.output("report.md").read_text()
+    assert "## Judged under `reference`" in text and "# Study of switches `selection`" in text
+    assert ctx.output("scale_curve.png").stat().st_size > 0 and ctx.output("scale_curve_reference.png").stat().st_size > 0
+
+    with pytest.raises(ValueError, match="member 'odd' .* matches no arm"):
+        member_arms({"odd": ["seed=0", "dagger.rounds=3"]}, arms, "seed")
+    (tmp_path / "bad").mkdir()
+    with pytest.raises(ValueError, match="no column success@strict"):
+        aggregate(StudyCtx(tmp_path / "bad", inputs, {**params, "protocols": ["strict"]}, overrides, name="bad"))
