@@ -2,6 +2,10 @@
 # (traced by the engine), the config subtrees in `params:`, the contents of the files named by
 # `files:` and its inputs' hashes, so the cache cannot go stale. Every key: docs/pipeline.md.
 schema: singer.schema:Config   # the composed config is checked against it before any stage runs
+resolve:  # what `auto` means on this machine, fixed before keys are built: a shared cache never mixes bf16 and fp32
+  bc.precision: singer.machine:precision
+  dagger.precision: singer.machine:precision
+  perception.train.precision: singer.machine:precision
 groups:  # lists named once: `$name` in a stage's list of that kind stands for the whole list
   deps:
     scene: [scene.ply, scene.meta, scene.field]

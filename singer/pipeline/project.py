@@ -54,11 +54,13 @@ class Project:
         self.store = store or Store.for_project(self.root)
         self.conf_dir = self.root / "conf"
         cache = self.store.cache / "compose"
+        self._resolved: dict[tuple[str, str], Any] = {}
         self.config = compose_config(self.conf_dir, self.overrides, cache)
         # Typed config: every composed config is checked before anything runs (exit 2).
         schema = load_schema(self.spec.schema) if self.spec.schema else None
         if schema is not None:
             validate_config(self.config, schema)
+        self.config = self._resolve_machine_settings(self.config)
         engine_cfg = self.config.get("engine") or {}
         skip = engine_cfg.get("skip") if isinstance(engine_cfg, dict) else None
         if skip:
@@ -89,6 +91,7 @@ class Project:
                     if schema is not None and tuple(extra) not in validated:
                         validate_config(cfg, schema)
                         validated.add(tuple(extra))
+                    cfg = self._resolve_machine_settings(cfg)
                 except PipelineError as error:
                     raise PipelineError(f"pipeline.yaml: stage '{stage.name}': foreach overrides: {error}") from None
             else:
@@ -114,6 +117,28 @@ class Project:
         self._file_memo: dict[str, str] = {}
         self.resolver = Resolver(self.root)
         self.import_cache = ImportCache(self.store.cache / "imports.json")
+
+    def _resolve_machine_settings(self, cfg: dict) -> dict:
+        """`cfg` with pipeline.yaml's `resolve:` applied: each listed setting replaced by what it
+        means on this machine, before any key is built (the composed config is not changed in
+        place: it may be the compose cache's)."""
+        for dotted, target in self.spec.resolve.items():
+            try:
+                value = get_path(cfg, dotted)
+            except KeyError:
+                continue  # a config group without that setting (perception=clipseg trains no segmenter)
+            memo = (dotted, repr(value))
+            if memo not in self._resolved:
+                module, _, name = target.partition(":")
+                try:
+                    import importlib
+
+                    fn = getattr(importlib.import_module(module), name)
+                    self._resolved[memo] = fn(value)
+                except Exception as error:  # a bad setting or a broken resolver is bad input, exit 2
+                    raise PipelineError(f"config: {dotted} = {value!r}: {target}: {type(error).__name__}: {error}") from None
+            cfg = _set_path(cfg, dotted.split("."), self._resolved[memo])
+        return cfg
 
     # ---- keys ----------------------------------------------------------------------------
     def closure(self, stage: Stage) -> Closure:
@@ -255,6 +280,13 @@ class Project:
     def close(self) -> None:
         self.store.stat_cache.save()
         self.import_cache.save()
+
+
+def _set_path(node: dict, parts: list[str], value: Any) -> dict:
+    """A copy of `node` with the value at `parts` replaced (copies along the path only)."""
+    out = dict(node)
+    out[parts[0]] = value if len(parts) == 1 else _set_path(node[parts[0]], parts[1:], value)
+    return out
 
 
 def key_of(material: dict) -> str:

@@ -40,6 +40,13 @@ else, so a stage with groups is the same stage as one with the lists written out
 
 An optional top-level `schema: module:Dataclass` (imported from the project directory) is the
 config's type: the engine checks every composed config against it before any stage runs.
+
+An optional top-level `resolve: {config.path: module:function}` names settings a machine
+decides (a precision `auto`, say): each function maps the composed value to what it means on
+this machine, and that value replaces it before any key is built. A key then names the
+computation a machine actually does, so a shared cache never serves one machine's result to
+another as the same computation. The functions must be cheap (they run on every command); a
+path the composed config does not have is left alone.
 """
 
 from __future__ import annotations
@@ -55,7 +62,7 @@ import yaml
 from singer.pipeline.errors import PipelineError
 
 STAGE_KEYS = {"run", "code", "params", "files", "deps", "optional_deps", "outs", "foreach", "desc", "publish"}
-TOP_KEYS = {"stages", "schema", "groups"}
+TOP_KEYS = {"stages", "schema", "groups", "resolve"}
 # A group's kind (its section under `groups:`) -> the list keys it may be spliced into.
 GROUP_KINDS = {"deps": ("deps", "optional_deps"), "params": ("params",), "files": ("files",)}
 GROUP_REF_RE = re.compile(r"^\$(?P<name>[A-Za-z_][A-Za-z0-9_\-]*)$")
@@ -137,6 +144,7 @@ class PipelineSpec:
     bases: dict[str, list[str]]  # base name -> its stage names (variants, or itself)
     schema: str | None = None  # "module:attribute" of the config's dataclass schema
     skipped: dict[str, str] = field(default_factory=dict)  # left-out stage -> why (see `without`)
+    resolve: dict[str, str] = field(default_factory=dict)  # config path -> "module:function" (per machine)
 
     def without(self, names: list[str]) -> "PipelineSpec":
         """This pipeline with the stages `names` left out ('train' = every variant). A stage
@@ -166,7 +174,8 @@ class PipelineSpec:
             kept[name] = stage
         bases = {b: [n for n in ns if n in kept] for b, ns in self.bases.items()}
         return PipelineSpec(path=self.path, stages=kept, bases={b: ns for b, ns in bases.items() if ns},
-                            schema=self.schema, skipped={n: skip[n] for n in self.stages if n in skip})
+                            schema=self.schema, skipped={n: skip[n] for n in self.stages if n in skip},
+                            resolve=dict(self.resolve))
 
     def resolve_targets(self, names: list[str]) -> list[str]:
         """Stage names for CLI targets: 'train' means every variant; 'train@small' one."""
@@ -334,6 +343,10 @@ def load_spec(project: Path, check_imports: bool = True) -> PipelineSpec:
     if schema is not None and (not isinstance(schema, str) or not RUN_RE.match(schema)):
         raise _fail(None, f"`schema` must be 'module:attribute' (a dataclass), got {schema!r}")
     groups = _load_groups(raw.get("groups"))
+    resolve = raw.get("resolve") or {}
+    if not isinstance(resolve, dict) or not all(
+            isinstance(k, str) and k and isinstance(v, str) and RUN_RE.match(v) for k, v in resolve.items()):
+        raise _fail(None, f"`resolve` must map config paths to 'module:function', got {resolve!r}")
     stages_raw = raw["stages"]
     if not isinstance(stages_raw, dict) or not stages_raw:
         raise _fail(None, "`stages:` must be a non-empty mapping")
@@ -480,7 +493,8 @@ def load_spec(project: Path, check_imports: bool = True) -> PipelineSpec:
                 declared=list(resolved),
             )
     order = _topological_order(expanded)
-    return PipelineSpec(path=path, stages={n: expanded[n] for n in order}, bases=bases, schema=schema)
+    return PipelineSpec(path=path, stages={n: expanded[n] for n in order}, bases=bases, schema=schema,
+                        resolve=dict(resolve))
 
 
 def _expand_dep(stage: str | None, dep: str, definitions: dict, bases: dict, where: str | None = None) -> list[str]:
