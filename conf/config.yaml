@@ -20,6 +20,17 @@ engine:
   skip: []                  # stages to leave out, e.g. [search, failures]: a stage needing a left-out stage's output
                             # is left out too, unless pipeline.yaml lists that dep in `optional_deps`; keys unchanged
 
+# A shared remote cache (docs/cluster.md). Not in any key: where a result was computed or cached does
+# not change what it is. Credentials come from the environment (AWS_ACCESS_KEY_ID, ...) or a profile.
+store:
+  remote: null               # s3://BUCKET/PREFIX
+  endpoint: null             # an S3-compatible server (SeaweedFS, MinIO): http://host:8333; null: AWS_ENDPOINT_URL or AWS
+  profile: null
+  region: null
+  fetch: true                # a stage whose key has a complete remote record is downloaded, not computed
+  push: "off"                # off | on_success: push every stage that ran (blobs first, the record last)
+  timeout_s: 5.0
+
 collision:
   voxel_m: 0.05
   opacity_min: 0.3

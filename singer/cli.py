@@ -5,8 +5,10 @@
     singer lineage TARGET [OVERRIDE ...] [--latest | --key KEY] [--json | --dot]
     singer show TARGET [OVERRIDE ...] [--latest | --key KEY] [--json]
     singer reproduce STAGE [OVERRIDE ...] [--latest | --key KEY] [--keep] [--json]
-    singer verify [--json]
-    singer gc [--dry-run] [--keep N] [--json]
+    singer verify [--json] [--remote [--sample N] [OVERRIDE ...]]
+    singer gc [--dry-run] [--keep N] [--json] [--remote [--grace S] [OVERRIDE ...]]
+    singer push [TARGET ...] [OVERRIDE ...] [--no-substeps] [--json]   (to store.remote)
+    singer pull [TARGET ...] [OVERRIDE ...] [--no-substeps] [--json]
     singer export TARGET PATH [OVERRIDE ...] [--latest | --key KEY]
     singer study [NAME] [OVERRIDE ...] [--members A,B] [--publish DIR] [--json]   (conf/study/NAME.yaml, default "default")
     singer render ...            (delegates to singer.sim.render_cli.main)
@@ -74,7 +76,7 @@ def cmd_run(args) -> int:
             rows = assess(project, wanted, forced)
             project.close()
             for row in rows:
-                status = "cached" if row.state == "fresh" else "would-run"
+                status = {"fresh": "cached", "remote": "cached (remote)"}.get(row.state, "would-run")
                 entry = {"stage": row.stage, "status": status, "seconds": 0.0, "key": row.key, "reasons": row.reasons}
                 if args.multirun:
                     entry["overrides"] = member
@@ -273,9 +275,94 @@ def _store(args):
     return Store.for_project(_project(args))
 
 
+def _remote(args, overrides: list[str]):
+    """The project composed under `overrides` and its remote (exit 2 when none is configured)."""
+    from singer.pipeline.engine import Project
+    from singer.store.remote import RemoteError, from_config
+
+    project = Project(_project(args), overrides)
+    try:
+        remote = from_config(project.config.get("store") or {})
+    except RemoteError as error:
+        raise PipelineError(str(error)) from None
+    if remote is None:
+        raise PipelineError("no remote: set store.remote=s3://BUCKET/PREFIX (and store.endpoint for a server "
+                            "other than AWS), in conf/config.yaml or as an override")
+    try:
+        remote.check()
+    except RemoteError as error:
+        raise PipelineError(str(error)) from None
+    return project, remote
+
+
+def _transfer_lines(verb: str, report) -> list[str]:
+    lines = [f"singer: {p}" for p in report.problems]
+    moved = "sent" if verb == "push" else "received"
+    lines.append(f"{verb}: {len(report.records)} records {moved}, {len(report.present)} already there, "
+                 f"{report.substeps} sub-steps, {report.blobs} blobs ({report.bytes} bytes)")
+    return lines
+
+
+def cmd_push(args) -> int:
+    """Upload what the targets (default: every stage of the composed config) were built from."""
+    from singer.pipeline.engine import assess
+    from singer.store.sync import push
+
+    targets, overrides = _split(args.items)
+    project, remote = _remote(args, overrides)
+    names = project.spec.resolve_targets(targets) if targets else list(project.spec.stages)
+    rows = assess(project, names)
+    project.close()
+    wanted = set(names)
+    missing = [r.stage for r in rows if r.stage in wanted and r.state != "fresh"]
+    if missing and targets:
+        raise PipelineError(f"not computed for this config (run them first): {', '.join(missing)}")
+    keys = [r.key for r in rows if r.stage in wanted and r.state == "fresh"]
+    if not keys:
+        raise PipelineError("nothing to push: no stage of this config is computed (`singer run` first)")
+    report = push(project.store, remote, keys, substeps=not args.no_substeps,
+                  echo=None if args.json else (lambda line: print(line, flush=True)))
+    if args.json:
+        print(json.dumps({"remote": remote.url, "records": report.records, "present": report.present,
+                          "substeps": report.substeps, "blobs": report.blobs, "bytes": report.bytes,
+                          "problems": report.problems}, indent=1))
+    else:
+        print("\n".join(_transfer_lines("push", report)))
+    return 1 if report.problems else 0
+
+
+def cmd_pull(args) -> int:
+    """Download (and verify) what the targets of the composed config need from the remote."""
+    from singer.pipeline.engine import assess
+    from singer.store.sync import pull
+
+    targets, overrides = _split(args.items)
+    project, remote = _remote(args, overrides)
+    names = project.spec.resolve_targets(targets) if targets else list(project.spec.stages)
+    rows = assess(project, names)
+    project.close()
+    keys = [r.key for r in rows if r.state == "remote"]
+    absent = [r.stage for r in rows if r.state not in ("fresh", "remote")]
+    report = pull(project.store, remote, keys, substeps=not args.no_substeps,
+                  echo=None if args.json else (lambda line: print(line, flush=True)))
+    if args.json:
+        print(json.dumps({"remote": remote.url, "records": report.records, "present": report.present,
+                          "substeps": report.substeps, "blobs": report.blobs, "bytes": report.bytes,
+                          "problems": report.problems, "not_on_remote": absent}, indent=1))
+    else:
+        print("\n".join(_transfer_lines("pull", report)))
+        if absent:
+            print(f"not on the remote for this config (a `singer run` computes them): {', '.join(absent)}")
+    return 1 if report.problems else 0
+
+
 def cmd_verify(args) -> int:
     from singer.store.maintenance import verify
 
+    if args.remote:
+        return _verify_remote(args)
+    if args.sample is not None:
+        raise PipelineError("--sample goes with --remote")
     report = verify(_store(args))
     if args.json:
         print(json.dumps({"checked": report.checked, "corrupt": report.corrupt}, indent=1))
@@ -289,11 +376,54 @@ def cmd_verify(args) -> int:
     return 1 if report.corrupt else 0
 
 
+def _verify_remote(args) -> int:
+    from singer.store.sync import verify_remote
+
+    if args.sample is not None and args.sample < 1:
+        raise PipelineError("--sample must be at least 1")
+    project, remote = _remote(args, args.items)
+    check = verify_remote(project.store, remote, sample=args.sample)
+    if args.json:
+        print(json.dumps({"remote": remote.url, "objects": check.objects, "checked": check.checked,
+                          "corrupt": check.corrupt, "broken_records": check.broken_records}, indent=1))
+    else:
+        for digest in check.corrupt:
+            print(f"corrupt  {digest}  quarantined on the remote")
+        for broken in check.broken_records:
+            print(f"record   {broken['key']}  ({broken['stage']}) names missing blobs: "
+                  + ", ".join(d[:12] for d in broken["missing"]) + "  (never served)")
+        print(f"verified {check.checked} of {check.objects} remote objects: {len(check.corrupt)} corrupt, "
+              f"{len(check.broken_records)} records with missing blobs")
+    return 1 if check.corrupt or check.broken_records else 0
+
+
+def _gc_remote(args) -> int:
+    from singer.store.sync import gc_remote
+
+    if args.grace < 0:
+        raise PipelineError("--grace must be >= 0 seconds")
+    _, remote = _remote(args, args.items)
+    report = gc_remote(remote, keep=args.keep, grace_s=args.grace, dry_run=args.dry_run)
+    verb = "would delete" if args.dry_run else "deleted"
+    if args.json:
+        print(json.dumps({"remote": remote.url, "dry_run": report.dry_run, "kept_records": report.kept_records,
+                          "records": report.records, "substeps": report.substeps, "objects": report.objects,
+                          "bytes": report.bytes}, indent=1))
+        return 0
+    print(f"remote {remote.url}: kept {report.kept_records} records; {verb} {len(report.records)} records, "
+          f"{len(report.substeps)} sub-steps, {len(report.objects)} objects ({report.bytes} bytes)")
+    return 0
+
+
 def cmd_gc(args) -> int:
     from singer.store.maintenance import gc
 
     if args.keep < 1:
         raise PipelineError("--keep must be at least 1")
+    if args.remote:
+        return _gc_remote(args)
+    if args.items:
+        raise PipelineError(f"overrides go with --remote (they name the remote), got {' '.join(args.items)}")
     report = gc(_store(args), keep=args.keep, dry_run=args.dry_run)
     verb = "would delete" if args.dry_run else "deleted"
     if args.json:
@@ -381,14 +511,30 @@ def build_parser() -> argparse.ArgumentParser:
     p.set_defaults(func=cmd_reproduce)
 
     p = sub.add_parser("verify", parents=[common], help="re-hash every object; quarantine corrupt ones")
+    p.add_argument("items", nargs="*", metavar="OVERRIDE", help="with --remote: overrides naming the remote")
+    p.add_argument("--remote", action="store_true", help="the remote's objects (store.remote) instead of the local ones")
+    p.add_argument("--sample", type=int, default=None, metavar="N", help="with --remote: re-hash N random objects")
     p.add_argument("--json", action="store_true")
     p.set_defaults(func=cmd_verify)
 
     p = sub.add_parser("gc", parents=[common], help="delete what no kept run record references")
+    p.add_argument("items", nargs="*", metavar="OVERRIDE", help="with --remote: overrides naming the remote")
     p.add_argument("--dry-run", action="store_true", help="list what would be deleted")
     p.add_argument("--keep", type=int, default=3, help="configurations kept per stage (default 3)")
+    p.add_argument("--remote", action="store_true",
+                   help="the remote's store: keep what the newest --keep keys of every remote ref need")
+    p.add_argument("--grace", type=float, default=86400.0, metavar="S",
+                   help="with --remote: keep anything younger than S seconds (a push in flight; default 1 day)")
     p.add_argument("--json", action="store_true")
     p.set_defaults(func=cmd_gc)
+
+    for verb, helptext, func in (("push", "upload what the targets were built from to store.remote", cmd_push),
+                                 ("pull", "download (and verify) what the targets need from store.remote", cmd_pull)):
+        p = sub.add_parser(verb, parents=[common], help=helptext)
+        p.add_argument("items", nargs="*", metavar="STAGE|OVERRIDE")
+        p.add_argument("--no-substeps", action="store_true", help="records and outputs only, not the sub-steps")
+        p.add_argument("--json", action="store_true")
+        p.set_defaults(func=func)
 
     p = sub.add_parser("export", parents=[common], help="copy an artifact out of the store")
     p.add_argument("items", nargs="+", metavar="TARGET|OVERRIDE")
@@ -444,3 +590,8 @@ def main(argv: list[str] | None = None) -> int:
     except BrokenPipeError:  # `singer ... | head`
         os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
         return 0
+    except Exception as error:
+        if type(error).__name__ == "RemoteError":  # singer.store.remote (imported only when a remote is used)
+            print(f"singer: error: {error}", file=sys.stderr)
+            return 2
+        raise

@@ -45,6 +45,19 @@ class Engine:
 
 
 @dataclass
+class StoreConfig:
+    """`store`: the shared remote cache (singer.store.remote; docs/cluster.md). Not in any key."""
+
+    remote: str | None = field()  # s3://BUCKET/PREFIX; null: the local store only
+    endpoint: str | None = field()  # an S3-compatible server's URL (null: AWS_ENDPOINT_URL or AWS)
+    profile: str | None = field()  # a profile of ~/.aws/config (null: the environment's credentials)
+    region: str | None = field()
+    fetch: bool = field()  # read-through: a stage with a complete remote record is downloaded, not computed
+    push: Literal["off", "on_success"] = field()  # write-through after each stage that ran
+    timeout_s: float = field(default=5.0, metadata={"gt": 0.0})  # connect timeout of each request
+
+
+@dataclass
 class Collision:
     """`collision`: the distance field built from the scene's Gaussians."""
 
@@ -316,6 +329,7 @@ class Config:
     torch_threads: int = _ge(1)  # torch threads of the training stages (in their keys: float sums split by thread)
     profile_name: str = field()
     engine: Engine = field()
+    store: StoreConfig = field()
     collision: Collision = field()
     sim: Sim = field()
     rollout: Rollout = field()

@@ -19,7 +19,7 @@ from singer.pipeline.spec import split_dep
 @dataclass
 class Assessment:
     stage: str
-    state: str  # fresh | stale | never-run
+    state: str  # fresh | remote (a complete record on store.remote: downloaded, not computed) | stale | never-run
     reasons: list[str]
     key: str | None
     record: dict | None  # the complete record for `key`, when fresh
@@ -94,6 +94,15 @@ def assess(project: Project, names: list[str] | None = None, force: set[str] = f
     selected = spec.ancestors(names) if names else list(spec.stages)
     store = project.store
     results: dict[str, Assessment] = {}
+    remote_cache: list = []  # made on the first stage that is not fresh locally (no-op status: no network)
+
+    def remote():
+        if not remote_cache:
+            from singer.pipeline.remote_cache import RemoteCache
+
+            remote_cache.append(RemoteCache.for_project(project))
+        return remote_cache[0]
+
     for name in selected:
         stage = spec.stages[name]
         inputs: dict[str, str] = {}
@@ -101,7 +110,7 @@ def assess(project: Project, names: list[str] | None = None, force: set[str] = f
         for dep in stage.deps:
             producer, out = split_dep(dep)
             upstream = results[producer]
-            if upstream.state == "fresh" and producer not in force:
+            if upstream.state in ("fresh", "remote") and producer not in force:
                 inputs[dep] = upstream.record["outputs"][out]["hash"]
             else:
                 unknown[dep] = producer
@@ -122,6 +131,12 @@ def assess(project: Project, names: list[str] | None = None, force: set[str] = f
         if key and name not in force and store.record_complete(record):
             results[name] = Assessment(name, "fresh", [], key, record, environment_drift(record))
             continue
+        if key and name not in force and remote() is not None:
+            served = remote().servable(key)
+            if served is not None:
+                results[name] = Assessment(name, "remote", [f"on {remote().remote.url}: downloaded, not computed"],
+                                           key, served)
+                continue
         waiting: dict[str, list[str]] = {}
         for dep, producer in unknown.items():
             waiting.setdefault(producer, []).append(split_dep(dep)[1])

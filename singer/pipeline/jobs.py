@@ -136,7 +136,7 @@ def child_result(store, stage: Stage, key: str, t0: float, returncode: int, stdo
                            f"this run {key}: the project changed while it ran")
     if row is not None and row["status"] in ("ran", "cached") and store.record_complete(record):
         outputs = {n: o["hash"] for n, o in record["outputs"].items()}
-        return StageResult(stage.name, row["status"], wall, key, outputs)
+        return StageResult(stage.name, row["status"], wall, key, outputs, source=row.get("source", "local"))
     error = (record or {}).get("error") or {}
     text = f"{error.get('type')}: {error.get('message')}" if error.get("bad_input") else error.get("traceback")
     return StageResult(stage.name, "failed", wall, key,

@@ -106,6 +106,14 @@ class Project:
             if cfg.get("seed") != self.seed:
                 raise PipelineError(f"pipeline.yaml: stage '{stage.name}': foreach overrides may not change `seed`")
             self.stage_configs[stage.name] = cfg
+        store_cfg = self.config.get("store") or {}
+        if isinstance(store_cfg, dict) and store_cfg.get("remote"):
+            from singer.store.remote import RemoteError, parse_url
+
+            try:
+                parse_url(store_cfg["remote"])  # a malformed remote is bad input for every command
+            except RemoteError as error:
+                raise PipelineError(str(error)) from None
         self.executor_config = dict(self.config.get("executor") or {})
         self.strict_env = bool(engine_cfg.get("strict_env", False)) if isinstance(engine_cfg, dict) else False
         jobs = engine_cfg.get("jobs", 1) if isinstance(engine_cfg, dict) else 1

@@ -115,9 +115,13 @@ class StageResult:
     error: str | None = None
     bad_input: bool = False
     out_of_space: bool = False  # the disk filled up: the run stops after this stage
+    source: str = "local"  # a cached result's origin: local | remote (downloaded from store.remote)
 
     def as_json(self) -> dict:
-        return {"stage": self.stage, "status": self.status, "seconds": round(self.seconds, 3), "key": self.key}
+        row = {"stage": self.stage, "status": self.status, "seconds": round(self.seconds, 3), "key": self.key}
+        if self.source != "local":
+            row["source"] = self.source
+        return row
 
 
 def exit_code(results: list[StageResult]) -> int:

@@ -31,6 +31,9 @@ class Runner:
         self.echo = echo or (lambda line: print(line, flush=True))
         self.err = err or (lambda line: print(line, file=sys.stderr, flush=True))
         self.publish = publish  # copy outputs to `publish` folders (off for a scratch recomputation)
+        from singer.pipeline.remote_cache import RemoteCache
+
+        self.remote = RemoteCache.for_project(project, err=self.err) if publish else None
 
     def run(self, targets: list[str] | None = None, force: list[str] | None = None) -> list[StageResult]:
         spec = self.project.spec
@@ -42,6 +45,8 @@ class Runner:
             self.echo("left out (engine.skip): " + ", ".join(
                 n if why == "engine.skip" else f"{n} ({why})" for n, why in spec.skipped.items()))
         self.project.check_run_targets(order)  # a missing function fails before any stage runs
+        if self.remote is not None:
+            self.remote.start()  # a remote that store.push needs must answer before any stage runs
         self.store.root.mkdir(parents=True, exist_ok=True)
         self.store.clean_stale_staging()
         results: dict[str, StageResult] = {}
@@ -73,7 +78,8 @@ class Runner:
     def _report(self, stage: Stage, result: StageResult) -> None:
         if self.publish and stage.publish and result.status in ("ran", "cached"):
             self._publish(stage, result)
-        self.echo(f"{result.stage}  {result.status}  {result.seconds:.2f}s")
+        status = result.status + (f" ({result.source})" if result.source != "local" else "")
+        self.echo(f"{result.stage}  {status}  {result.seconds:.2f}s")
         if result.out_of_space:
             self.err(f"singer: stage '{result.stage}': {result.error}")
         elif result.error:
@@ -106,7 +112,7 @@ class Runner:
             self.err(f"[{stage.name}] waiting for another run computing key {key[:12]}")
             lock.acquire()
         try:
-            cached = None if forced else self._if_cached(stage, key, t0)
+            cached = None if forced else self._if_cached(stage, key, t0, fetch=True)
             if cached is not None:
                 return cached
             return self._execute(stage, key, material, inputs, input_keys, t0)
@@ -119,20 +125,30 @@ class Runner:
         publish_copies(self.project.root / stage.publish,
                        {file_name: self.store.object_path(result.outputs[name]) for name, file_name in stage.outs.items()})
 
-    def _if_cached(self, stage: Stage, key: str, t0: float) -> StageResult | None:
-        """The cached result when `key` has a complete run (its ref is moved to it), else None."""
+    def _if_cached(self, stage: Stage, key: str, t0: float, fetch: bool = False) -> StageResult | None:
+        """The cached result when `key` has a complete run (its ref is moved to it), else None.
+        With `fetch` (the caller holds the key's lock) a complete remote record is downloaded."""
         record = self.store.read_record(key)
+        source = "local"
         if not self.store.record_complete(record):
-            return None
+            record = self.remote.fetch(self.store, key) if fetch and self.remote is not None else None
+            if record is None:
+                return None
+            source = "remote"
         self.store.update_ref(stage.name, key, _now())
-        return self._cached(stage, key, record, t0)
+        result = self._cached(stage, key, record, t0)
+        result.source = source
+        return result
 
     def _cached(self, stage: Stage, key: str, record: dict, t0: float) -> StageResult:
         outputs = {n: o["hash"] for n, o in record["outputs"].items()}
         return StageResult(stage.name, "cached", time.perf_counter() - t0, key, outputs)
 
     def _execute(self, stage, key, material, inputs, input_keys, t0) -> StageResult:
-        return execute_stage(self, stage, key, material, inputs, input_keys, t0)
+        result = execute_stage(self, stage, key, material, inputs, input_keys, t0)
+        if result.status == "ran" and self.remote is not None:
+            self.remote.push(self.store, stage.name, key)  # store.push = on_success: blobs, then the record
+        return result
 
 
 def run_pipeline(project_dir: str | os.PathLike, targets: list[str] | None = None, overrides: list[str] | None = None,
