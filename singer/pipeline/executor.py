@@ -11,7 +11,10 @@
   while it is more (`SharedCoresExecutor`). A stage left alone takes the freed cores
   from its next item on.
 * ray: `ray.init(address=...)` for an existing cluster (the project directory is shipped as
-  the job's working_dir), or a local Ray with `num_cpus=workers`; one task per item.
+  the job's working_dir), or a local Ray with `num_cpus=workers`; one task per item. The
+  item's input files (values naming a file or folder under the store or the project) travel
+  by content through Ray's object store and are written to the worker's own node
+  (`singer.pipeline.shipping`): no worker reads the driver's disk.
 
 Results always come back in item order; randomness must come from the item, never from the
 worker, so every executor gives the same results.
@@ -285,17 +288,58 @@ class SharedCoresExecutor(ProcessExecutor):
 
 _ray_started_here = False
 
+# Set, in the runtime env of a Ray that `RayExecutor` starts on this machine, to the project
+# directory; on a cluster the project is the job's working_dir (the workers' cwd) instead.
+RAY_PROJECT_ENV = "SINGER_RAY_PROJECT"
+# Under the node's Ray session directory: the inputs shipped to that node's workers.
+SHIPPED_DIR = "singer-inputs"
 
-def _ray_call(project: str, module_name: str, qualname: str, item: Any) -> Any:
-    """Runs on a Ray worker: import `fn` from the project (not from the worker's cwd), call it.
+_materializer = None
+
+
+def _node_scratch_dir() -> str:
+    """Where this Ray worker writes shipped inputs: its node's Ray session directory (under
+    the node's own temp_dir, on the node's disk), else this process's temp dir."""
+    try:
+        import ray
+
+        base = ray._private.worker.global_worker.node.get_session_dir_path()
+    except Exception:  # not in a Ray worker, or a Ray without that (private) accessor
+        base = None
+    if not base or not os.path.isdir(base):
+        import tempfile
+
+        base = tempfile.gettempdir()
+    return os.path.join(base, SHIPPED_DIR)
+
+
+def _materialize(item: Any) -> Any:
+    """Runs on a Ray worker: the item with each shipped input written to this node's disk."""
+    global _materializer
+    from singer.pipeline.shipping import Materializer
+
+    if _materializer is None:
+        import ray
+
+        _materializer = Materializer(_node_scratch_dir(), ray.get)
+    return _materializer.unpack(item)
+
+
+def _ray_call(module_name: str, qualname: str, item: Any) -> Any:
+    """Runs on a Ray worker: import `fn` from the project (not from the worker's cwd), write
+    the item's shipped inputs to this node, call fn.
 
     Ray puts the driver's working directory first on a worker's sys.path, which may hold
     another project's `stages/`; so the function travels by name and is imported here with
-    the project first on sys.path. On a remote cluster the project is the job's working_dir.
+    the project first on sys.path. On a cluster the project is the job's working_dir (the
+    worker's cwd); a Ray started here names it in `RAY_PROJECT_ENV`. No path of the driver's
+    travels with the call.
     """
     import importlib
 
-    root = project if os.path.isdir(project) else os.getcwd()
+    root = os.environ.get(RAY_PROJECT_ENV) or ""
+    if not os.path.isdir(root):
+        root = os.getcwd()
     if sys.path[:1] != [root]:
         if root in sys.path:
             sys.path.remove(root)
@@ -307,6 +351,7 @@ def _ray_call(project: str, module_name: str, qualname: str, item: Any) -> Any:
         if locations and root not in locations:
             for name in [n for n in sys.modules if n == top or n.startswith(top + ".")]:
                 del sys.modules[name]
+    item = _materialize(item)
     before = set(sys.modules)  # Ray reuses workers across stages: report what this call loads
     fn: Any = importlib.import_module(module_name)
     for part in qualname.split("."):
@@ -315,12 +360,20 @@ def _ray_call(project: str, module_name: str, qualname: str, item: Any) -> Any:
 
 
 class RayExecutor(Executor):
+    """One Ray task per item. The item's input files travel by content through Ray's object
+    store (`singer.pipeline.shipping`): a value naming a file or folder under the store or
+    the project becomes a placeholder, and the worker writes the bytes to its own node's disk
+    and gets that path. Nothing is read from the driver's disk on a worker. The function
+    travels by module and qualname; Ray retries a task whose worker or node dies."""
+
     kind = "ray"
 
     def __init__(self, workers: int, project: Path, address: str | None):
         super().__init__(workers, project)
         self.address = address
         self._remote_cache: dict = {}
+        self.shipped_files = 0  # distinct contents put into the object store, all map calls
+        self.shipped_bytes = 0
 
     def _ensure_ray(self):
         global _ray_started_here
@@ -336,13 +389,41 @@ class RayExecutor(Executor):
             else:
                 pythonpath = os.pathsep.join([str(self.project)] + [p for p in sys.path if p])
                 ray.init(
+                    address="local",  # a Ray of its own, not one that `ray start` runs here
                     num_cpus=self.workers,
                     include_dashboard=False,
-                    runtime_env={"env_vars": {"PYTHONPATH": pythonpath}},
+                    runtime_env={"env_vars": {"PYTHONPATH": pythonpath, RAY_PROJECT_ENV: str(self.project)}},
                     log_to_driver=True,
                 )
             _ray_started_here = True
         return ray
+
+    def roots(self) -> list[Path]:
+        """The driver's folders that a worker cannot read: the project and the store."""
+        from singer.store import Store
+
+        return [self.project.absolute(), Store.for_project(self.project).root]
+
+    def _ship(self, ray, items: list, log=None) -> list:
+        from singer.pipeline.shipping import Shipper
+
+        shipper = Shipper(self.roots(), ray.put)
+        shipped = []
+        for index, item in enumerate(items):
+            try:
+                shipped.append(shipper.pack(item))
+            except Exception as error:
+                raise _note(error, index, item)
+        self.shipped_files += shipper.shipped_files
+        self.shipped_bytes += shipper.shipped_bytes
+        if log is not None and shipper.shipped_files:
+            log.info("ray: shipped %d input files (%.1f MB) through the object store",
+                     shipper.shipped_files, shipper.shipped_bytes / 1e6)
+        if log is not None and shipper.missing:
+            log.warning("ray: %d item value(s) name paths under the store or project that do not exist "
+                        "(passed as they are; a worker cannot reach the driver's disk): %s",
+                        len(shipper.missing), ", ".join(shipper.missing[:3]))
+        return shipped
 
     def map(self, fn, items, desc=None, log=None):
         if not items:
@@ -354,7 +435,8 @@ class RayExecutor(Executor):
         module_name, qualname = fn.__module__, fn.__qualname__
         if module_name == "__main__" or "<locals>" in qualname:
             raise PipelineError(f"ctx.map with executor=ray needs a module-level function, got {module_name}.{qualname}")
-        refs = [remote.remote(str(self.project), module_name, qualname, item) for item in items]
+        shipped = self._ship(ray, items, log)  # holds the object refs until every task is done
+        refs = [remote.remote(module_name, qualname, item) for item in shipped]
         index_of = {ref: i for i, ref in enumerate(refs)}
         pending = list(refs)
 
@@ -378,6 +460,7 @@ class RayExecutor(Executor):
             for ref in pending:
                 ray.cancel(ref, force=True)
             raise
+        del shipped
         return results
 
 
