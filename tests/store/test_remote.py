@@ -246,3 +246,39 @@ def test_verify_remote_samples_and_finds_a_corrupt_object(toy, tmp_path, remote_
     digest = objects[0].rsplit("/", 2)[-2] + objects[0].rsplit("/", 1)[-1]
     assert full["corrupt"] == [digest] and full["broken_records"]  # its owner is now reported, never served
     assert singer_in(toy, tmp_path / "a", "verify", "--remote", *remote, "--sample", "0", check=2).returncode == 2
+
+
+def test_a_remote_that_dies_mid_run_leaves_the_run_going_locally_and_nothing_partial(toy, tmp_path, monkeypatch):
+    """Its own server (the module's must live on): stopped while `rounds` sleeps, then
+    restarted from the same data to look at what the run left there."""
+    from s3server import start_server, stop_server
+
+    server = start_server(tmp_path / "weed")
+    try:
+        for name, value in server.env().items():
+            monkeypatch.setenv(name, value)
+        url = f"s3://{server.new_bucket()}/cache"
+        remote = [f"+store.remote={url}", f"+store.endpoint={server.endpoint}", "+store.push=on_success",
+                  "+store.timeout_s=1"]
+        run = subprocess.Popen([sys.executable, "-m", "singer", "--project", str(toy), "run", "--json", *remote,
+                                "rounds.sleep_s=4"], env=_env(tmp_path / "a"), stdout=subprocess.PIPE,
+                               stderr=subprocess.PIPE, text=True)
+        deadline = time.monotonic() + 120
+        while not (tmp_path / "calls.log").exists() or "rounds" not in (tmp_path / "calls.log").read_text():
+            assert time.monotonic() < deadline and run.poll() is None, "the run never reached `rounds`"
+            time.sleep(0.2)
+        stop_server(server.process)
+        out, err = run.communicate(timeout=180)
+        assert run.returncode == 0, err
+        assert {r["status"] for r in json.loads(out)} == {"ran"}
+        assert err.count("going on without the remote (nothing partial was pushed)") == 1
+        server = start_server(tmp_path / "weed")
+        server.wait_for(split_url(url)[0])
+        client = server.client()
+        _remote_is_consistent(client, url)
+        pushed = remote_keys(client, url, "actions")
+        assert 0 < len(pushed) < len(json.loads(out))  # the stages before the outage, and only those
+        back = [f"+store.remote={url}", f"+store.endpoint={server.endpoint}"]  # restarted on new ports
+        assert singer_in(toy, tmp_path / "a", "verify", "--remote", *back).returncode == 0
+    finally:
+        stop_server(server.process)
