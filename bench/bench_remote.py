@@ -86,8 +86,9 @@ def main() -> dict:
         env = {**os.environ, **server.env(), "PYTHONPATH": str(REPO)}
         bucket = server.new_bucket()
         remote = [f"store.remote=s3://{bucket}/cache", f"store.endpoint={server.endpoint}"]
-        source = Path(os.environ["BENCH_REMOTE_STORE"]) if scratch else root / "fresh"
-        if not scratch:
+        given = os.environ.get("BENCH_REMOTE_STORE")
+        source = Path(given) if given else root / "fresh"
+        if not given:
             fresh, _ = _singer(source, "run", env=env)
             out["fresh_run_s"] = round(fresh, 1)
         size = _store_bytes(source)

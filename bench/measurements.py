@@ -25,6 +25,8 @@ import sys
 from dataclasses import dataclass
 from pathlib import Path
 
+from singer.pipeline.host import cpu_kind  # noqa: F401 (the one CPU-kind label; bench.__main__ uses it too)
+
 HERE = Path(__file__).resolve().parent
 ROOT = HERE.parent
 RESULTS = HERE / "results"
@@ -35,48 +37,6 @@ OPS = {"<=": operator.le, "<": operator.lt, ">=": operator.ge, ">": operator.gt,
 
 # ---------------------------------------------------------------------------------------------
 # CPU kind
-
-
-_BF16 = ("amx_bf16", "avx512_bf16")
-
-
-def _family(model: str) -> str:
-    """Vendor and brand ("AMD EPYC", "Intel Xeon"), else the cleaned model name: model numbers
-    of one family differ between hosts of the same cloud type, while the flags carry what
-    changes this project's numbers and bits."""
-    text = re.sub(r"\((?:R|TM)\)", " ", model, flags=re.IGNORECASE)
-    text = re.sub(r"@.*$", " ", text)  # the clock speed
-    words = [w for w in text.split() if w.upper() != "CPU" and w.lower() != "processor"
-             and not re.fullmatch(r"\d+-core", w, flags=re.IGNORECASE)]
-    for index, word in enumerate(words):
-        if word.lower() in ("amd", "intel") and index + 1 < len(words):
-            return f"{'AMD' if word.lower() == 'amd' else 'Intel'} {words[index + 1]}"
-    return " ".join(words) or "unknown CPU"
-
-
-def _tier(flags: list[str] | None) -> list[str]:
-    """The extensions that set a kind apart: bf16 support if any, else the widest vectors."""
-    if flags is None:
-        return ["flags unknown"]
-    if any(f in flags for f in ("asimd", "sve", "sve2", "bf16")):  # Arm's Features line
-        vector = next((f for f in ("sve2", "sve", "asimd") if f in flags), None)
-        return [f for f in (vector, "bf16" if "bf16" in flags else None) if f]
-    bf16 = [f for f in _BF16 if f in flags]
-    if bf16:
-        return bf16
-    for flag in ("avx512f", "avx2"):
-        if flag in flags:
-            return [flag]
-    return ["no avx2"]
-
-
-def cpu_kind(cpu: dict | None) -> str:
-    """A stable label for `singer.pipeline.host.cpu_description()`'s {"model", "flags"}:
-    "AMD EPYC (avx2)", "Intel Xeon (amx-bf16, avx512-bf16)"."""
-    if not cpu:
-        return "unknown CPU"
-    tier = ", ".join(f.replace("_", "-") for f in _tier(cpu.get("flags")))
-    return f"{_family(str(cpu.get('model') or ''))} ({tier})"
 
 
 def cpu_slug(kind: str) -> str:
@@ -402,7 +362,7 @@ def render(results_dir: Path = RESULTS, bench_dir: Path = HERE) -> str:
         "Each CPU kind has its own section, with the latest run of each topic on it. Compare figures",
         "only within one kind: bf16 training needs AVX-512 BF16 or AMX, and the compiled kernels",
         "vectorize for what the CPU has. A kind is the CPU family and the extensions that set it apart",
-        "(`bench.measurements.cpu_kind`). Goals are declared beside each benchmark (`GOALS` in",
+        "(`singer.pipeline.host.cpu_kind`). Goals are declared beside each benchmark (`GOALS` in",
         "`bench/bench_<topic>.py`) and judged here against its latest figure.",
         "",
     ]

@@ -25,6 +25,7 @@ from collections import Counter
 from pathlib import Path
 
 from singer.pipeline.errors import PipelineError
+from singer.pipeline.host import cpu_kind  # one label for a CPU kind, as the benchmarks use
 
 PROVENANCE_FILE = "provenance.json"
 INDEX_FILE = "README.md"
@@ -57,14 +58,6 @@ def git_commit(root: Path, exclude: Path | list[Path] | None = None) -> dict:
     status = git("status", "--porcelain", "--untracked-files=no", *pathspec)
     changed = [line[3:] for line in (status or "").splitlines() if line.strip()]
     return {"commit": commit.strip(), "dirty": changed}
-
-
-def cpu_kind(cpu: dict | None) -> str:
-    """"AMD EPYC (avx2, fma)": the model and the SIMD extensions that change results or speed."""
-    if not cpu:
-        return "unknown CPU"
-    flags = cpu.get("flags")
-    return f"{cpu.get('model') or 'unknown'} ({', '.join(flags) if flags else 'no listed extensions' if flags == [] else 'flags unknown'})"
 
 
 def file_sha256(path: Path) -> str | None:
