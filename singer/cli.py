@@ -295,65 +295,54 @@ def _remote(args, overrides: list[str]):
     return project, remote
 
 
-def _transfer_lines(verb: str, report) -> list[str]:
-    lines = [f"singer: {p}" for p in report.problems]
-    moved = "sent" if verb == "push" else "received"
-    lines.append(f"{verb}: {len(report.records)} records {moved}, {len(report.present)} already there, "
-                 f"{report.substeps} sub-steps, {report.blobs} blobs ({report.bytes} bytes)")
-    return lines
+def _transfer(args, verb: str) -> int:
+    """`singer push` / `singer pull`: the targets' stages of the composed config (default: every
+    stage), assessed against the local store and the remote, then moved."""
+    from singer.pipeline.engine import assess
+    from singer.store.sync import pull, push
+
+    targets, overrides = _split(args.items)
+    project, remote = _remote(args, overrides)
+    names = project.spec.resolve_targets(targets) if targets else list(project.spec.stages)
+    rows = [r for r in assess(project, names) if r.stage in set(names) or verb == "pull"]
+    project.close()
+    if verb == "push":
+        missing = [r.stage for r in rows if r.state != "fresh"]
+        if missing and targets:
+            raise PipelineError(f"not computed for this config (run them first): {', '.join(missing)}")
+        keys, absent = [r.key for r in rows if r.state == "fresh"], []
+        if not keys:
+            raise PipelineError("nothing to push: no stage of this config is computed (`singer run` first)")
+    else:
+        keys = [r.key for r in rows if r.state == "remote"]
+        absent = [r.stage for r in rows if r.state not in ("fresh", "remote")]
+    move = push if verb == "push" else pull
+    report = move(project.store, remote, keys, substeps=not args.no_substeps,
+                  echo=None if args.json else (lambda line: print(line, flush=True)))
+    if args.json:
+        print(json.dumps({"remote": remote.url, "records": report.records, "present": report.present,
+                          "substeps": report.substeps, "blobs": report.blobs, "bytes": report.bytes,
+                          "problems": report.problems, **({"not_on_remote": absent} if verb == "pull" else {})},
+                         indent=1))
+    else:
+        for problem in report.problems:
+            print(f"singer: {problem}")
+        print(f"{verb}: {len(report.records)} records {'sent' if verb == 'push' else 'received'}, "
+              f"{len(report.present)} already there, {report.substeps} sub-steps, {report.blobs} blobs "
+              f"({report.bytes} bytes)")
+        if absent:
+            print(f"not on the remote for this config (a `singer run` computes them): {', '.join(absent)}")
+    return 1 if report.problems else 0
 
 
 def cmd_push(args) -> int:
     """Upload what the targets (default: every stage of the composed config) were built from."""
-    from singer.pipeline.engine import assess
-    from singer.store.sync import push
-
-    targets, overrides = _split(args.items)
-    project, remote = _remote(args, overrides)
-    names = project.spec.resolve_targets(targets) if targets else list(project.spec.stages)
-    rows = assess(project, names)
-    project.close()
-    wanted = set(names)
-    missing = [r.stage for r in rows if r.stage in wanted and r.state != "fresh"]
-    if missing and targets:
-        raise PipelineError(f"not computed for this config (run them first): {', '.join(missing)}")
-    keys = [r.key for r in rows if r.stage in wanted and r.state == "fresh"]
-    if not keys:
-        raise PipelineError("nothing to push: no stage of this config is computed (`singer run` first)")
-    report = push(project.store, remote, keys, substeps=not args.no_substeps,
-                  echo=None if args.json else (lambda line: print(line, flush=True)))
-    if args.json:
-        print(json.dumps({"remote": remote.url, "records": report.records, "present": report.present,
-                          "substeps": report.substeps, "blobs": report.blobs, "bytes": report.bytes,
-                          "problems": report.problems}, indent=1))
-    else:
-        print("\n".join(_transfer_lines("push", report)))
-    return 1 if report.problems else 0
+    return _transfer(args, "push")
 
 
 def cmd_pull(args) -> int:
     """Download (and verify) what the targets of the composed config need from the remote."""
-    from singer.pipeline.engine import assess
-    from singer.store.sync import pull
-
-    targets, overrides = _split(args.items)
-    project, remote = _remote(args, overrides)
-    names = project.spec.resolve_targets(targets) if targets else list(project.spec.stages)
-    rows = assess(project, names)
-    project.close()
-    keys = [r.key for r in rows if r.state == "remote"]
-    absent = [r.stage for r in rows if r.state not in ("fresh", "remote")]
-    report = pull(project.store, remote, keys, substeps=not args.no_substeps,
-                  echo=None if args.json else (lambda line: print(line, flush=True)))
-    if args.json:
-        print(json.dumps({"remote": remote.url, "records": report.records, "present": report.present,
-                          "substeps": report.substeps, "blobs": report.blobs, "bytes": report.bytes,
-                          "problems": report.problems, "not_on_remote": absent}, indent=1))
-    else:
-        print("\n".join(_transfer_lines("pull", report)))
-        if absent:
-            print(f"not on the remote for this config (a `singer run` computes them): {', '.join(absent)}")
-    return 1 if report.problems else 0
+    return _transfer(args, "pull")
 
 
 def cmd_verify(args) -> int:
