@@ -10,6 +10,8 @@
     singer push [TARGET ...] [OVERRIDE ...] [--no-substeps] [--json]   (to store.remote)
     singer pull [TARGET ...] [OVERRIDE ...] [--no-substeps] [--json]
     singer export TARGET PATH [OVERRIDE ...] [--latest | --key KEY]
+    singer export-policy TARGET DIR [OVERRIDE ...] [--latest | --key KEY]   (ONNX + manifest, docs/deploy.md)
+    singer fly --pilot DIR --out PATH [OVERRIDE ...] [--batch-size N]   (the seen starts, flown with the export)
     singer study [NAME] [OVERRIDE ...] [--members A,B] [--publish DIR] [--json]   (conf/study/NAME.yaml, default "default")
     singer render ...            (delegates to singer.sim.render_cli.main)
 
@@ -239,6 +241,231 @@ def cmd_export(args) -> int:
         shutil.copyfile(target.store.object_path(out["hash"]), path)  # a writable copy
         print(f"{label}  {out['hash'][:12]}  -> {path}")
     return 0
+
+
+# ---- export-policy -----------------------------------------------------------------------
+SEGMENTER_OUTS = ("weights", "config", "embeddings")
+
+
+def _upstream(store, record: dict, stage: str) -> dict | None:
+    """The run record of `stage` that `record` was built from, directly or through its inputs
+    (breadth first): for a policy, the perception_train run of its own pipeline."""
+    seen, frontier = set(), [record]
+    while frontier:
+        following = []
+        for rec in frontier:
+            for label, entry in sorted((rec.get("inputs") or {}).items()):
+                key = entry.get("key")
+                if not key or key in seen:
+                    continue
+                seen.add(key)
+                upstream = store.read_record(key)
+                if upstream is None:
+                    continue
+                if label.partition(".")[0] == stage:
+                    return upstream
+                following.append(upstream)
+        frontier = following
+    return None
+
+
+def cmd_export_policy(args) -> int:
+    """A policy and the segmenter its flights use, as ONNX + manifest for singer.deploy."""
+    words = [w for w in args.items if not ("=" in w or w.startswith("~"))]
+    if ("=" in args.dir or args.dir.startswith("~")) and len(words) == 2:  # as cmd_export: DIR before overrides
+        args.items = [w for w in args.items if w != words[1]] + [args.dir]
+        args.dir = words[1]
+    if "=" in args.dir or args.dir.startswith("~"):
+        raise PipelineError(f"export-policy takes TARGET DIR [OVERRIDE ...]; {args.dir!r} is an override, not a DIR")
+    dest = Path(args.dir)
+    if dest.exists() and (not dest.is_dir() or any(dest.iterdir())):
+        raise PipelineError(f"{dest} exists and is not an empty folder; export-policy writes a new one")
+    target = _resolve(args)
+    record = target.record
+    if record is None or "weights" not in record.get("outputs", {}) or "config" not in record.get("outputs", {}):
+        outs = ", ".join((record or {}).get("outputs", {})) or "one object"
+        raise PipelineError(f"{target.text} is not a policy stage's run (it names {outs}); "
+                            f"name a policy: bc@*, dagger@* or iql@*")
+    store = target.store
+    policy_config = store.object_path(record["outputs"]["config"]["hash"])
+    try:
+        doc = json.loads(policy_config.read_text())
+    except (OSError, json.JSONDecodeError) as error:
+        raise PipelineError(f"{target.stage}.config is not readable JSON: {error}") from None
+    if not isinstance(doc, dict) or doc.get("format") != "singer.svnet/1":
+        raise PipelineError(f"{target.stage} is not a policy: its config has format {doc.get('format')!r}")
+    seg = _upstream(store, record, "perception_train")
+    if seg is None or not all(out in seg.get("outputs", {}) for out in SEGMENTER_OUTS):
+        raise PipelineError(f"{target.stage} (key {record['key'][:12]}) was not built on a perception_train run "
+                            f"in this store, so the segmenter its flights use is unknown")
+    perception = (seg.get("params") or {}).get("perception") or {}
+    backend = perception.get("eval_backend")
+    if backend != "learned":
+        raise PipelineError(f"the flights of this config use perception.eval_backend={backend}; export-policy "
+                            f"ships the learned segmenter only (similarity needs the simulator's label weights)")
+    camera = (seg.get("params") or {}).get("camera") or {}
+    image_size = list((doc.get("config") or {}).get("image_size") or [])
+    if image_size != [camera.get("width"), camera.get("height")]:
+        raise PipelineError(f"{target.stage} sees {image_size} images but its segmenter was trained at "
+                            f"{camera.get('width')}x{camera.get('height')}: they do not fly together")
+    queries = None
+    if "metrics" in seg.get("outputs", {}):
+        metrics = json.loads(store.object_path(seg["outputs"]["metrics"]["hash"]).read_text())
+        queries = metrics.get("queries")
+
+    def path(rec: dict, out: str) -> Path:
+        return store.object_path(rec["outputs"][out]["hash"])
+
+    artifacts = {f"{target.stage}.{o}": record["outputs"][o]["hash"] for o in ("weights", "config")}
+    artifacts.update({f"perception_train.{o}": seg["outputs"][o]["hash"] for o in SEGMENTER_OUTS})
+    shown = [o for o in record.get("overrides") or [] if not o.lstrip("+~").startswith("engine.jobs=")]
+    source = {"target": target.text, "stage": target.stage, "key": record["key"], "overrides": shown,
+              "segmenter_key": seg["key"], "eval_backend": backend, "artifacts": artifacts}
+    from singer.policy.export import ExportError, export_pilot_files
+
+    try:
+        manifest = export_pilot_files(dest, policy_weights=path(record, "weights"), policy_config=policy_config,
+                                      segmenter_weights=path(seg, "weights"), segmenter_config=path(seg, "config"),
+                                      embeddings=path(seg, "embeddings"), queries=queries, source=source)
+    except ExportError as error:
+        raise PipelineError(str(error)) from None
+    for name, part in (("segmenter", manifest["perception"]["segmenter"]), ("policy", manifest["policy"])):
+        fallback = f" (after: {'; '.join(part['exporter_notes'])})" if part["exporter_notes"] else ""
+        print(f"{name}  {part['file']}  {part['exporter']} exporter, opset {part['opset']}, "
+              f"probe |onnx - torch| <= {part['probe_max_abs_difference']:.2g}{fallback}")
+    for name, entry in manifest["files"].items():
+        print(f"{name}  {entry['sha256'][:12]}  {entry['bytes']} B")
+    print(f"{target.stage} (key {record['key'][:12]}) -> {dest}/ (manifest.json)")
+    return 0
+
+
+# ---- fly ---------------------------------------------------------------------------------
+def _paired(store, project, stage: str, manifest: dict, flown: dict) -> tuple[list | None, str]:
+    """The torch evaluation's seen outcomes of the same starts, in the order of `flown`'s rows,
+    and a line saying what was compared (None when the evaluation of this config did not fly
+    these weights)."""
+    import pyarrow.parquet as pq
+
+    from singer.pipeline.engine import assess
+
+    name = f"eval_{stage}"
+    if name not in project.spec.stages:
+        return None, f"no torch evaluation to pair with: {stage} has no {name} stage"
+    row = assess(project, [name])[-1]
+    if row.state != "fresh":
+        return None, f"no torch evaluation to pair with: {name} is not computed for this config"
+    weights = (row.record.get("inputs") or {}).get(f"{stage}.weights", {}).get("hash")
+    if weights != manifest.get("source", {}).get("artifacts", {}).get(f"{stage}.weights"):
+        return None, f"no torch evaluation to pair with: {name} of this config flew other weights than the pilot's"
+    table = pq.read_table(store.object_path(row.record["outputs"]["episodes"]["hash"]),
+                          columns=["policy", "regime", "perception", "branch_id", "query", "outcome"]).to_pylist()
+    torch_rows = [r for r in table if r["policy"] == stage and r["regime"] == "seen" and r["perception"] == "learned"]
+    keys = list(zip(flown["branch_id"], flown["query"]))
+    if [(r["branch_id"], r["query"]) for r in torch_rows] != keys:
+        return None, f"no torch evaluation to pair with: {name}'s seen starts are not these ({len(torch_rows)} rows)"
+    return [r["outcome"] for r in torch_rows], f"paired with {name} (key {row.key[:12]}), start for start"
+
+
+def cmd_fly(args) -> int:
+    """The evaluation's seen starts flown with an exported pilot; its episodes table."""
+    from singer.deploy import Pilot, PilotError
+    from singer.pipeline.engine import Project
+
+    _, overrides = _split(args.items)
+    targets = [w for w in args.items if w not in overrides]
+    if targets:
+        raise PipelineError(f"fly takes overrides only (the pilot is --pilot DIR), got {' '.join(targets)}")
+    if args.batch_size is not None and args.batch_size < 1:
+        raise PipelineError(f"--batch-size must be at least 1, got {args.batch_size}")
+    out = Path(args.out)
+    if out.exists() and not out.is_file():
+        raise PipelineError(f"--out {out} exists and is not a file")
+    try:
+        pilot = Pilot.from_dir(args.pilot)
+    except PilotError as error:
+        raise PipelineError(str(error)) from None
+    manifest = pilot.manifest
+    stage = str(manifest.get("source", {}).get("stage") or "pilot")
+    if pilot.has_arrival:
+        raise PipelineError(f"{stage} has an arrival output; fly --pilot flies policies judged from outside only "
+                            f"(the declaration rule is not part of singer.deploy)")
+    project = Project(_project(args), overrides)  # bad overrides exit 2 here
+    try:
+        cfg = project.config
+        camera = cfg["camera"]
+        if (int(camera["width"]), int(camera["height"])) != (pilot.width, pilot.height):
+            raise PipelineError(f"the pilot sees {pilot.width}x{pilot.height} frames, this config renders "
+                                f"{camera['width']}x{camera['height']}: pass the config it was trained in")
+        from singer.pipeline.engine import assess
+
+        expert = assess(project, ["expert"])[-1]
+        if expert.state != "fresh":
+            raise PipelineError(f"expert was not computed for this config: run `singer run expert "
+                                f"{' '.join(overrides)}`".rstrip() + " first")
+        flown, jobs, results = _fly_seen(project.store, cfg, expert.record, pilot, stage, manifest, args)
+        torch_outcomes, note = _paired(project.store, project, stage, manifest, flown)
+    finally:
+        project.close()
+    import pyarrow as pa
+    import pyarrow.parquet as pq
+
+    flown["runtime"] = ["onnx"] * len(jobs)
+    flown["torch_outcome"] = pa.array(torch_outcomes if torch_outcomes is not None else [None] * len(jobs), pa.string())
+    out.parent.mkdir(parents=True, exist_ok=True)
+    pq.write_table(pa.table(flown), out)
+    n = len(jobs)
+    success = sum(o == "success" for o in flown["outcome"])
+    print(f"{stage} (onnx pilot {args.pilot}): {n} seen flights, {success} successes -> {out}")
+    print(note)
+    if torch_outcomes is not None and n:
+        pairs = list(zip(flown["outcome"], torch_outcomes))
+        both = sum(a == "success" and b == "success" for a, b in pairs)
+        onnx_only = sum(a == "success" and b != "success" for a, b in pairs)
+        torch_only = sum(a != "success" and b == "success" for a, b in pairs)
+        same = sum(a == b for a, b in pairs)
+        print(f"success: onnx {success}/{n}, torch {both + torch_only}/{n}; both {both}, onnx only {onnx_only}, "
+              f"torch only {torch_only}, neither {n - both - onnx_only - torch_only}; same outcome {same}/{n}")
+    return 0
+
+
+def _fly_seen(store, cfg: dict, expert_record: dict, pilot, stage: str, manifest: dict, args):
+    """The seen jobs of the evaluation (singer.learn.evaluation.episode_jobs, the config's seed,
+    starts and noise streams), flown with the pilot: (episodes columns, jobs, results)."""
+    from singer.deploy.fly import fly_jobs
+    from singer.learn.evaluation import EpisodeTable, episode_jobs, with_reference_lengths
+    from singer.learn.branches import references_by_branch
+    from singer.learn.jobs import PerceptionPaths, PolicyPaths, WorldPaths
+    from singer.learn.world import load_scene
+
+    inputs = expert_record.get("inputs") or {}
+    ply, meta, field = (str(store.object_path(inputs[f"scene.{o}"]["hash"])) for o in ("ply", "meta", "field"))
+    trajectories = store.object_path(expert_record["outputs"]["trajectories"]["hash"])
+    ev = cfg["evaluate"]
+    queries = None
+    if ev.get("queries"):
+        scene = load_scene(ply, meta)
+        queries = {scene.target(str(q)).query for q in ev["queries"]}  # an unknown query exits 2
+    base = {"world": WorldPaths(ply, meta, field), "perception": PerceptionPaths("onnx", ply, meta),
+            "policy": PolicyPaths(str(Path(args.pilot) / "policy.onnx"), str(Path(args.pilot) / "manifest.json")),
+            "image_size": (pilot.width, pilot.height), "sim": dict(cfg["sim"]), "augment": dict(cfg["augment"]),
+            "mpc": dict(cfg["expert"]["mpc"])}
+    refs = {"train": references_by_branch(trajectories, "train"), "unseen": {}}
+    jobs = with_reference_lengths(episode_jobs(base, refs, int(ev["seen_per_object"]), set(), [], cfg["seed"],
+                                               ("seen",), queries, 0, ev.get("seen_branches"),
+                                               str(ev.get("seen_start", "perturbed"))))
+    from singer.deploy import PilotError
+
+    for query in sorted({job.query for job in jobs}):
+        try:
+            pilot.query_embedding(query)
+        except PilotError as error:  # a pilot of another scene
+            raise PipelineError(str(error)) from None
+    size = int(args.batch_size or cfg["rollout"]["eval_batch_size"])
+    results = fly_jobs(pilot, jobs, batch_size=size,
+                       progress=lambda done, total: print(f"fly: batch {done}/{total}", file=sys.stderr, flush=True))
+    table = EpisodeTable()
+    table.add(stage, "learned", jobs, results)
+    return table.columns(), jobs, results
 
 
 # ---- reproduce ---------------------------------------------------------------------------
@@ -530,6 +757,22 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("path", metavar="PATH")
     _run_choice(p)
     p.set_defaults(func=cmd_export)
+
+    p = sub.add_parser("export-policy", parents=[common],
+                       help="a policy and its segmenter as ONNX + manifest, for singer.deploy (no torch, no store)")
+    p.add_argument("items", nargs="+", metavar="TARGET|OVERRIDE")
+    p.add_argument("dir", metavar="DIR")
+    _run_choice(p)
+    p.set_defaults(func=cmd_export_policy)
+
+    p = sub.add_parser("fly", parents=[common],
+                       help="fly the evaluation's seen starts with an exported pilot (onnxruntime); its episodes table")
+    p.add_argument("items", nargs="*", metavar="OVERRIDE")
+    p.add_argument("--pilot", metavar="DIR", required=True, help="a folder written by `singer export-policy`")
+    p.add_argument("--out", metavar="PATH", required=True, help="the episodes parquet to write")
+    p.add_argument("--batch-size", type=int, default=None, metavar="N",
+                   help="flights in lockstep (default rollout.eval_batch_size)")
+    p.set_defaults(func=cmd_fly)
 
     p = sub.add_parser("study", parents=[common], help="run a study's members (cached), then its aggregate")
     p.add_argument("items", nargs="*", metavar="NAME|OVERRIDE")

@@ -1,0 +1,435 @@
+"""Export a policy and the segmenter it flies with for a vehicle: ONNX graphs plus a manifest.
+
+`export_pilot(DIR, policy, segmenter, embeddings)` writes the folder that
+`singer.deploy.Pilot.from_dir` flies from, without torch and without the store:
+
+    segmenter.onnx       the text-conditioned segmenter: (rgb, query_embedding) -> heatmap
+    policy.onnx          SV-Net: (image, vision_state, command_state, history[, centroid]) -> command
+    text_embeddings.npz  the query (and label) embeddings the flights used, as perception_train wrote them
+    colormap.npy         the turbo table (256, 3) uint8 that turns a quantized heatmap into the policy's image
+    manifest.json        names, shapes, dtypes, every pre- and post-processing constant, sources, sha256s
+
+What is exported is what a flight runs (`singer.learn.rollout.fly_policy_batch` with the
+learned backend): the sigmoid of the segmenter's logits, and SV-Net's command head on
+`command_features` in eval mode (no dropout), both with a dynamic batch axis. Each graph comes
+from the dynamo exporter (opset 18); a module it cannot export falls back to the TorchScript
+exporter, and the manifest says which one made each file and why. Either way the graph is run
+in onnxruntime on probe batches of two sizes beside torch before it is kept: a trace that
+froze a data-dependent branch or lost the batch axis is refused (`ExportError`, exit 2)
+instead of shipped. The text encoder is not exported (see `TEXT_ENCODER_NOTE`).
+
+The folder is written aside and renamed into place at the end, so a failed export leaves none.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import io
+import json
+import logging
+import os
+import re
+import shutil
+import tempfile
+import warnings
+from pathlib import Path
+
+import numpy as np
+import torch
+from torch import nn
+
+from singer.deploy import manifest as layout
+from singer.deploy.features import FEATURE_NAMES
+from singer.deploy.history import FRAME_LAYOUT
+from singer.policy.history import FRAME_DIM, HISTORY_DIM, HISTORY_FRAMES, HOVER_COMMAND, NOMINAL_DT
+from singer.policy.svnet import COMMAND_STATE_INDEX, VISION_STATE_INDEX, SVNet
+
+EXPORTERS = ("dynamo", "torchscript")
+# Probe outputs must agree this closely with torch (float32 rounding of the same graph is ~1e-6).
+PROBE_RTOL, PROBE_ATOL = 1e-4, 1e-5
+PROBE_BATCHES = (1, 3)  # the example batch is 2: two other sizes show the batch axis is free
+
+TEXT_ENCODER_NOTE = (
+    "not exported: MiniLM's WordPiece tokenizer is Python, not an ONNX graph, so a vehicle would "
+    "need the transformers stack anyway; the pilot flies to the texts in text_embeddings.npz, the "
+    "vectors perception_train computed (one string per batch, L2-normalized) and the flights used")
+
+
+class ExportError(ValueError):
+    """The policy or segmenter cannot be exported (both exporters failed, or the graph does not
+    reproduce torch), or the destination is not usable. A `ValueError` with `exit_code = 2`."""
+
+    exit_code = 2
+
+
+class SegmenterGraph(nn.Module):
+    """What a flight computes from the segmenter: `torch.sigmoid(model(rgb01, query_embed))`."""
+
+    def __init__(self, model: nn.Module) -> None:
+        super().__init__()
+        self.model = model
+
+    def forward(self, rgb: torch.Tensor, query_embedding: torch.Tensor) -> torch.Tensor:
+        return torch.sigmoid(self.model(rgb, query_embedding))
+
+
+class PolicyGraph(nn.Module):
+    """What a flight computes from SV-Net: the command head on `command_features` (and the
+    arrival logit for a policy that has that output)."""
+
+    def __init__(self, model: SVNet) -> None:
+        super().__init__()
+        self.model = model
+        self.centroid = bool(model.config.centroid)
+        self.arrival = model.arrival is not None
+
+    def forward(self, image, vision_state, command_state, history, centroid=None):
+        features = self.model.command_features(image, vision_state, command_state, history,
+                                               centroid if self.centroid else None)
+        command = self.model.command(features)
+        if self.arrival:
+            return command, self.model.arrival(features).squeeze(-1)
+        return command
+
+
+@contextlib.contextmanager
+def _quiet_logs():
+    """torch logs a line per torchvision op that it cannot register (torchvision is not
+    installed) and dumps whole graphs when an export fails: the manifest keeps the reason."""
+    loggers = [logging.getLogger(name) for name in ["torch", *logging.root.manager.loggerDict]
+               if name == "torch" or name.startswith("torch.")]
+    levels = [logger.level for logger in loggers]
+    for logger in loggers:
+        logger.setLevel(logging.ERROR)
+    try:
+        yield
+    finally:
+        for logger, level in zip(loggers, levels):
+            logger.setLevel(level)
+
+
+def _first_line(error: BaseException) -> str:
+    text = re.sub(r"\x1b\[[0-9;]*m", "", str(error)).strip().splitlines()  # torch colours its messages
+    return f"{type(error).__name__}: {text[0] if text else ''}"[:300]
+
+
+def _reason(error: BaseException) -> str:
+    """The first line of the error and of its root cause (torch.onnx wraps the export's own)."""
+    root = error
+    while root.__cause__ is not None and root.__cause__ is not root:
+        root = root.__cause__
+    return _first_line(error) if root is error else f"{type(error).__name__} ({_first_line(root)})"[:400]
+
+
+def _io_spec(path: Path) -> dict:
+    """Inputs and outputs of an ONNX file as the manifest lists them (read from the graph)."""
+    import onnx
+
+    model = onnx.load(str(path), load_external_data=False)
+    initializers = {i.name for i in model.graph.initializer}
+
+    def entries(values):
+        out = []
+        for v in values:
+            if v.name in initializers:
+                continue
+            t = v.type.tensor_type
+            shape = [d.dim_value if d.HasField("dim_value") else "batch" for d in t.shape.dim]
+            out.append({"name": v.name, "shape": shape,
+                        "dtype": str(onnx.helper.tensor_dtype_to_np_dtype(t.elem_type))})
+        return out
+
+    opsets = {o.domain or "ai.onnx": int(o.version) for o in model.opset_import}
+    return {"inputs": entries(model.graph.input), "outputs": entries(model.graph.output), "opset": opsets.get("ai.onnx")}
+
+
+def _run_onnx(path: Path, names: list[str], args: tuple) -> list[np.ndarray]:
+    import onnxruntime as ort
+
+    options = ort.SessionOptions()
+    options.intra_op_num_threads = 1
+    session = ort.InferenceSession(str(path), sess_options=options, providers=["CPUExecutionProvider"])
+    return session.run(None, {n: a.detach().numpy() for n, a in zip(names, args)})
+
+
+def _probe_difference(module: nn.Module, path: Path, names: list[str], probes: list[tuple]) -> float:
+    """The largest |onnxruntime - torch| over the probes; raises if any is beyond rounding."""
+    worst = 0.0
+    for args in probes:
+        with torch.no_grad():
+            ref = module(*args)
+        ref = [r.numpy() for r in (ref if isinstance(ref, tuple) else (ref,))]
+        got = _run_onnx(path, names, args)
+        for r, g in zip(ref, got):
+            if g.shape != r.shape:
+                raise ExportError(f"the graph gives shape {g.shape} for a batch of {args[0].shape[0]}, torch {r.shape}")
+            if not np.allclose(g, r, rtol=PROBE_RTOL, atol=PROBE_ATOL):
+                raise ExportError(f"the graph does not reproduce torch on a probe batch of {args[0].shape[0]} "
+                                  f"(max |difference| {float(np.max(np.abs(g - r))):.3g})")
+            worst = max(worst, float(np.max(np.abs(g.astype(np.float64) - r))) if r.size else 0.0)
+    return worst
+
+
+def export_graph(module: nn.Module, example: tuple, probes: list[tuple], input_names: list[str],
+                 output_names: list[str], path: Path, what: str, exporters=EXPORTERS) -> dict:
+    """Export `module` to `path` (opset 18, dynamic axis 0 named "batch") with the first
+    exporter of `exporters` whose graph reproduces torch on `probes`; returns the manifest's
+    record of it: exporter, notes (why earlier exporters were passed over), probe difference."""
+    module = module.eval()
+    notes: list[str] = []
+    for exporter in exporters:
+        if exporter not in EXPORTERS:
+            raise ExportError(f"unknown exporter {exporter!r}; known: {', '.join(EXPORTERS)}")
+        path.unlink(missing_ok=True)
+        try:
+            # The exporters print progress, warn at every traced shape check and dump the graph
+            # when they fail: the CLI says what happened in one line, and the manifest keeps why
+            # an exporter was passed over.
+            with torch.no_grad(), warnings.catch_warnings(), contextlib.redirect_stdout(io.StringIO()), \
+                    contextlib.redirect_stderr(io.StringIO()), _quiet_logs():
+                warnings.simplefilter("ignore")
+                if exporter == "dynamo":
+                    batch = torch.export.Dim("batch", min=1)
+                    torch.onnx.export(module, example, str(path), dynamo=True, opset_version=layout.OPSET,
+                                      input_names=input_names, output_names=output_names, external_data=False,
+                                      dynamic_shapes=tuple({0: batch} for _ in example), verbose=False)
+                else:
+                    torch.onnx.export(module, example, str(path), dynamo=False, opset_version=layout.OPSET,
+                                      input_names=input_names, output_names=output_names,
+                                      dynamic_axes={n: {0: "batch"} for n in (*input_names, *output_names)})
+            difference = _probe_difference(module, path, input_names, probes)
+        except Exception as error:  # noqa: BLE001 - any exporter failure is a reason to try the next
+            notes.append(f"{exporter} exporter failed: {_reason(error)}")
+            continue
+        return {"exporter": exporter, "exporter_notes": notes, "probe_max_abs_difference": difference,
+                "probe_batches": [int(p[0].shape[0]) for p in probes]}
+    path.unlink(missing_ok=True)
+    raise ExportError(f"cannot export the {what}: " + "; ".join(notes))
+
+
+def _policy_inputs(model: SVNet, batch: int, generator: torch.Generator) -> tuple:
+    w, h = model.config.image_size
+    state = torch.randn(batch, 10, generator=generator)
+    state[:, 6:10] = state[:, 6:10] / state[:, 6:10].norm(dim=1, keepdim=True)
+    args = [torch.rand(batch, 3, h, w, generator=generator), state[:, list(VISION_STATE_INDEX)].contiguous(),
+            state[:, list(COMMAND_STATE_INDEX)].contiguous(), torch.randn(batch, HISTORY_DIM, generator=generator)]
+    if model.config.centroid:
+        args.append(torch.rand(batch, 3, generator=generator) * 2 - 1)
+    return tuple(args)
+
+
+def _segmenter_inputs(config, width: int, height: int, batch: int, generator: torch.Generator) -> tuple:
+    query = torch.randn(batch, config.embed_dim, generator=generator)
+    return torch.rand(batch, 3, height, width, generator=generator), query / query.norm(dim=1, keepdim=True)
+
+
+def turbo_table() -> np.ndarray:
+    from singer.perception.colormap import turbo
+
+    return turbo(np.arange(256, dtype=np.uint8)[None, :])[0]
+
+
+def _camera(width: int, height: int) -> dict:
+    from singer.sim import frames
+    from singer.sim.camera import Camera
+
+    cam = Camera.scaled(width, height)
+    return {"width": cam.width, "height": cam.height, "fx": cam.fx, "fy": cam.fy, "cx": cam.cx, "cy": cam.cy,
+            "model": "pinhole, no distortion: the training renders' camera",
+            "reference": {"width": frames.CAMERA_WIDTH, "height": frames.CAMERA_HEIGHT, "fx": frames.CAMERA_FX,
+                          "fy": frames.CAMERA_FY, "cx": frames.CAMERA_CX, "cy": frames.CAMERA_CY,
+                          "scaling": "fx * W / 640, fy * H / 360; c about the pixel corner: (c + 0.5) * s - 0.5"},
+            "offset_body_m": frames.CAMERA_OFFSET_BODY.tolist(),
+            "body_from_camera": frames.BODY_FROM_CAMERA.tolist(),
+            "axes": "looks along body +x; image u = right (body -y), v = down (body -z)",
+            "frame": "RGB uint8 (height, width, 3), row 0 at the top, as the renderer's rgb rounded to 0..255"}
+
+
+def _static_sections(policy: SVNet, percentile: float) -> dict:
+    from singer.sim import frames
+
+    cfg = policy.config
+    return {
+        "state": {
+            "dim": frames.STATE_DIM,
+            "layout": ["px", "py", "pz", "vx", "vy", "vz", "qw", "qx", "qy", "qz"],
+            "units": "m, m/s, unit quaternion",
+            "frames": ("world z-up (gravity (0, 0, -9.81)); body x forward, y left, z up; q (w, x, y, z) "
+                       "rotates body to world; v in the world frame"),
+            "vision_state_index": list(VISION_STATE_INDEX),
+            "command_state_index": list(COMMAND_STATE_INDEX),
+            "to_policy": "the state indexed as above, float64 -> float32",
+        },
+        "history": {
+            "frames": HISTORY_FRAMES, "frame_dim": FRAME_DIM, "dim": HISTORY_DIM,
+            "frame_layout": [list(f) for f in FRAME_LAYOUT],
+            "order": "oldest frame first; the newest frame ends at the current state; flattened frame by frame",
+            "frame": ("dt = t_j - t_(j-1); v_j; v_j - v_(j-1); q_(j-1)^-1 * q_j (wxyz, sign with w >= 0); "
+                      "the command executed between j-1 and j (clipped), in float64, then float32"),
+            "start_fill": {"dt_s": NOMINAL_DT, "velocity": "the first state's", "delta_velocity": [0.0, 0.0, 0.0],
+                           "relative_quaternion_wxyz": [1.0, 0.0, 0.0, 0.0], "command": HOVER_COMMAND.tolist(),
+                           "rule": "every frame that would need a state before the first one"},
+            "input_scale": "fixed per-value scaling inside policy.onnx (dt and delta v x 20, rates / 5)",
+        },
+        "control": {
+            "rate_hz": frames.CONTROL_HZ,
+            "command": ["collective_thrust", "body_rate_x_rad_s", "body_rate_y_rad_s", "body_rate_z_rad_s"],
+            "thrust_bounds": list(frames.THRUST_BOUNDS),
+            "rate_bound_rad_s": frames.RATE_BOUND,
+            "hover_thrust": frames.HOVER_THRUST,
+            "thrust_full_scale_n": frames.THRUST_N,
+            "mass_kg": frames.MASS_KG,
+            "clipping": "policy.onnx gives the raw command; thrust is clipped to thrust_bounds, rates to +-rate_bound",
+        },
+        "centroid": {
+            "features": list(FEATURE_NAMES),
+            "policy_inputs": list(FEATURE_NAMES[:3]) if cfg.centroid else [],
+            "computed_on": "the segmenter's float32 heatmap (not the quantized one), in float64",
+            "percentile": percentile,
+            "percentile_method": "linear interpolation (numpy.percentile's default)",
+            "mask": "M = pixels with H > P; if that is empty (a plateau at the maximum), H >= P",
+            "pixel_centres": "pixel (x, y) at (x + 0.5, y + 0.5)",
+            "bearing": "2 cx / width - 1, cx = sum_M (x + 0.5) H / sum_M H; + right",
+            "elevation": "2 cy / height - 1; + down",
+            "size": "sum_M H / (width * height), clipped to [0, 1]",
+            "confidence": "clip(max H, 0, 1) * clip((mean_M H - mean_notM H) / mean_M H, 0, 1)",
+            "degenerate": "max H == min H, or no mass in M: all four are 0",
+            "to_policy": "bearing, elevation, size as float32",
+        },
+    }
+
+
+def export_pilot(out_dir, policy: SVNet, segmenter: nn.Module, embeddings, *, queries=None, source: dict | None = None,
+                 exporters=EXPORTERS) -> dict:
+    """Write the pilot folder `out_dir` (which must not exist, or be empty) for `policy` (an
+    SVNet) flying on `segmenter`'s heatmaps, with the text embeddings file `embeddings`
+    (perception_train's text_embeddings.npz, copied byte for byte). `queries`: the texts the
+    pilot is for (default: every text in the file); `source`: provenance for the manifest.
+    Returns the manifest."""
+    from singer.perception.features import PERCENTILE
+    from singer.perception.text import EMBED_DIM, load_embeddings
+
+    out_dir = Path(out_dir)
+    if out_dir.exists() and (not out_dir.is_dir() or any(out_dir.iterdir())):
+        raise ExportError(f"{out_dir} exists and is not an empty folder; export into a new one")
+    if not isinstance(policy, SVNet):
+        raise ExportError(f"the policy must be an SVNet, got {type(policy).__name__}")
+    width, height = policy.config.image_size
+    seg_config = getattr(segmenter, "config", None)
+    if seg_config is None or getattr(seg_config, "embed_dim", None) != EMBED_DIM:
+        raise ExportError(f"the segmenter must be a TextSegmenter on {EMBED_DIM}-d text embeddings")
+    embeddings = Path(embeddings)
+    try:
+        texts, vectors = load_embeddings(embeddings)
+    except (OSError, ValueError, KeyError) as e:
+        raise ExportError(f"cannot read the text embeddings {embeddings}: {_first_line(e)}") from e
+    if vectors.shape != (len(texts), EMBED_DIM):
+        raise ExportError(f"{embeddings}: {vectors.shape} vectors for {len(texts)} texts of {EMBED_DIM} dimensions")
+    queries = list(texts if queries is None else queries)
+    missing = [q for q in queries if q not in texts]
+    if missing:
+        raise ExportError(f"{embeddings} has no embedding for the queries {missing}")
+
+    policy, segmenter = policy.eval(), segmenter.eval()
+    out_dir.parent.mkdir(parents=True, exist_ok=True)
+    work = Path(tempfile.mkdtemp(prefix=f".{out_dir.name}.export-", dir=out_dir.parent))
+    umask = os.umask(0)
+    os.umask(umask)
+    os.chmod(work, 0o777 & ~umask)  # mkdtemp's 0700 is for the temporary name, not for the folder shipped
+    try:
+        generator = torch.Generator().manual_seed(0)  # the probes: any inputs do; fixed ones repeat
+        seg_graph = SegmenterGraph(segmenter)
+        seg_probes = [_segmenter_inputs(seg_config, width, height, b, generator) for b in (2, *PROBE_BATCHES)]
+        seg_record = export_graph(seg_graph, seg_probes[0], seg_probes[1:], list(layout.SEGMENTER_INPUTS),
+                                  list(layout.SEGMENTER_OUTPUTS), work / layout.SEGMENTER_FILE, "segmenter", exporters)
+        pol_graph = PolicyGraph(policy)
+        pol_probes = [_policy_inputs(policy, b, generator) for b in (2, *PROBE_BATCHES)]
+        inputs = list(layout.POLICY_INPUTS[:5 if policy.config.centroid else 4])
+        outputs = list(layout.POLICY_OUTPUTS[:2 if pol_graph.arrival else 1])
+        pol_record = export_graph(pol_graph, pol_probes[0], pol_probes[1:], inputs, outputs,
+                                  work / layout.POLICY_FILE, "policy", exporters)
+        shutil.copyfile(embeddings, work / layout.EMBEDDINGS_FILE)
+        np.save(work / layout.COLORMAP_FILE, turbo_table(), allow_pickle=False)
+
+        manifest = _manifest(policy, seg_config, work, seg_record, pol_record, queries, texts, PERCENTILE, source)
+        (work / layout.MANIFEST).write_text(json.dumps(manifest, indent=1, sort_keys=True, allow_nan=False) + "\n")
+        if out_dir.exists():
+            out_dir.rmdir()  # empty (checked above): rename needs the name free
+        os.replace(work, out_dir)
+    except BaseException:
+        shutil.rmtree(work, ignore_errors=True)
+        raise
+    return manifest
+
+
+def _manifest(policy: SVNet, seg_config, work: Path, seg_record: dict, pol_record: dict, queries: list[str],
+              texts: list[str], percentile: float, source: dict | None) -> dict:
+    import onnx
+    import onnxruntime
+
+    import singer
+
+    cfg = policy.config
+    width, height = cfg.image_size
+    manifest = {
+        "format": layout.FORMAT,
+        "exported_with": {"singer": singer.__version__, "torch": torch.__version__, "onnx": onnx.__version__,
+                          "onnxruntime": onnxruntime.__version__, "opset": layout.OPSET},
+        "source": dict(source or {}),
+        "camera": _camera(width, height),
+        "perception": {
+            "backend": "learned (perception_train's text-conditioned segmenter)",
+            "segmenter": {"file": layout.SEGMENTER_FILE, **_io_spec(work / layout.SEGMENTER_FILE), **seg_record,
+                          "input_scale": 255.0,
+                          "input": "RGB uint8 (B, H, W, 3) -> float32 (B, 3, H, W) / input_scale",
+                          "normalization_in_graph": {"pixel_mean": list(seg_config.pixel_mean),
+                                                     "pixel_std": list(seg_config.pixel_std),
+                                                     "rule": "(x - pixel_mean) / pixel_std per channel"},
+                          "output": "heatmap in [0, 1]: the sigmoid of the logits, at the input resolution",
+                          "config": seg_config.to_json_dict()},
+            "text": {"file": layout.EMBEDDINGS_FILE, "dim": int(seg_config.embed_dim), "queries": queries,
+                     "texts": texts, "arrays": {"texts": "unicode (N,)", "vectors": "float32 (N, dim), unit L2 norm"},
+                     "encoder_exported": False, "encoder": TEXT_ENCODER_NOTE},
+        },
+        "policy": {"file": layout.POLICY_FILE, **_io_spec(work / layout.POLICY_FILE), **pol_record,
+                   "image_kind": cfg.image_kind,
+                   "image": ("turbo colour of the quantized heatmap" if cfg.image_kind == "heatmap" else "the RGB frame")
+                   + ", uint8 (B, H, W, 3) -> float32 (B, 3, H, W) / image_scale",
+                   "image_scale": 255.0,
+                   "quantization": "levels = uint8(rint(clip(heatmap, 0, 1) * 255)) in float32",
+                   "colormap_file": layout.COLORMAP_FILE,
+                   "colormap": "OpenCV COLORMAP_TURBO in RGB order, (256, 3) uint8, indexed by the level",
+                   "centroid": bool(cfg.centroid), "arrival": policy.arrival is not None,
+                   "command_output": "raw (before clipping)",
+                   "arrival_output": "logit; the probability is its sigmoid" if policy.arrival is not None else None,
+                   "config": cfg.to_dict(), "frozen": list(policy.frozen_parts)},
+        **_static_sections(policy, float(percentile)),
+    }
+    files = (layout.SEGMENTER_FILE, layout.POLICY_FILE, layout.EMBEDDINGS_FILE, layout.COLORMAP_FILE)
+    manifest["files"] = {name: layout.file_entry(work / name) for name in files}
+    return manifest
+
+
+def export_pilot_files(out_dir, *, policy_weights, policy_config, segmenter_weights, segmenter_config, embeddings,
+                       queries=None, source: dict | None = None, exporters=EXPORTERS) -> dict:
+    """`export_pilot` from the files a flight loads (`singer.learn.world.load_policy_model`
+    and `load_heatmap_backend`); the manifest's source gets each input file's sha256."""
+    from singer.perception.segmenter import load_segmenter
+    from singer.policy.io import load_policy, load_policy_config
+
+    inputs = {"policy.weights": policy_weights, "policy.config": policy_config,
+              "segmenter.weights": segmenter_weights, "segmenter.config": segmenter_config,
+              "segmenter.embeddings": embeddings}
+    for name, path in inputs.items():
+        if not Path(path).is_file():
+            raise ExportError(f"{name}: {path} does not exist")
+    try:
+        model = load_policy(Path(policy_weights), Path(policy_config))
+        meta = load_policy_config(Path(policy_config)).get("meta", {})
+        segmenter = load_segmenter(Path(segmenter_weights), Path(segmenter_config))
+    except (ValueError, OSError) as e:
+        raise ExportError(f"cannot load what the flights load: {_first_line(e)}") from e
+    source = dict(source or {})
+    source.setdefault("policy_meta", meta)
+    source["files"] = {name: {"file": Path(path).name, **layout.file_entry(path)} for name, path in inputs.items()}
+    return export_pilot(out_dir, model, segmenter, embeddings, queries=queries, source=source, exporters=exporters)
