@@ -79,7 +79,10 @@ def _check_closure(stage: Stage, resolver: Resolver, loaded, closure_files) -> N
     """Every project module the stage (or a worker) loaded must lie in its traced closure; a
     module reached some other way (`importlib.import_module` on a computed name) would leave
     the key incomplete, so the stage fails instead."""
-    local = loaded_project_modules(resolver, loaded)
+    # The engine's own modules (this folder, singer/store) are not stage code: an executor may
+    # load one while the stage runs (the Ray executor's input shipping), and no key hashes them.
+    local = {name: rel for name, rel in loaded_project_modules(resolver, loaded).items()
+             if not _is_engine_module(sys.modules.get(name))}
     elsewhere = {}
     for name, rel in local.items():
         path = getattr(sys.modules.get(name), "__file__", None)

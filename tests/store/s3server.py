@@ -54,12 +54,14 @@ class S3Server:
                             aws_secret_access_key=SECRET_KEY, region_name="us-east-1")
 
     def wait_for(self, bucket: str, timeout_s: float = 60.0) -> None:
-        """Until `bucket` lists (after a restart the filer reloads its volumes first)."""
+        """Until `bucket` lists and its objects read (after a restart the volumes load later)."""
         client = self.client()
         deadline = time.monotonic() + timeout_s
         while True:
-            try:
-                client.list_objects_v2(Bucket=bucket, MaxKeys=1)
+            try:  # listed and readable: the volume servers answer too, not only the filer
+                for page in client.get_paginator("list_objects_v2").paginate(Bucket=bucket):
+                    for item in page.get("Contents", []):
+                        client.get_object(Bucket=bucket, Key=item["Key"])["Body"].read()
                 return
             except Exception:
                 if time.monotonic() > deadline:
@@ -83,7 +85,7 @@ class S3Server:
 def start_server(directory: Path, timeout_s: float = 90.0) -> S3Server:
     ports = {name: _free_port() for name in ("master.port", "master.port.grpc", "volume.port", "volume.port.grpc",
                                              "filer.port", "filer.port.grpc", "s3.port", "s3.port.grpc",
-                                             "s3.port.iceberg", "metricsPort")}
+                                             "s3.port.iceberg", "s3.port.lance", "metricsPort")}
     directory.mkdir(parents=True, exist_ok=True)
     log = open(directory / "weed.log", "w")
     command = [weed_binary(), "server", "-s3", "-ip=127.0.0.1", "-ip.bind=127.0.0.1", f"-dir={directory}",
