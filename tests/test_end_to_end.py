@@ -336,3 +336,36 @@ def test_leaving_stages_out_reruns_only_the_evaluation_and_report_without_them(t
     # The full run's evaluate is still its own cached key.
     again = {r["stage"]: r["status"] for r in json.loads(singer(project, "run", "profile=tiny", "--json").stdout)}
     assert set(again.values()) == {"cached"}
+
+
+def test_an_evaluation_stage_on_a_three_node_ray_cluster_flies_the_local_pools_episodes(tiny_run, tmp_path):
+    """A head and two worker nodes (one CPU each, each with its own temp dir) on this machine:
+    the same evaluation stage, forced, gives the very episodes the local pool gave."""
+    import shutil
+    import tempfile
+
+    from ray.cluster_utils import Cluster
+
+    project, results = tiny_run
+    local = {r["stage"]: r["key"] for r in results}["eval_bc@centroid"]
+    record = json.loads((project / "artifacts" / "actions" / f"{local}.json").read_text())
+    temp_dirs = [tempfile.mkdtemp(prefix=f"sgr-e2e{i}-", dir="/tmp") for i in range(3)]  # short: Ray's sockets
+    address_file = Path("/tmp/ray/ray_current_cluster")
+    before = address_file.read_text() if address_file.is_file() else None
+    cluster = Cluster(initialize_head=True, head_node_args={"num_cpus": 1, "temp_dir": temp_dirs[0]})
+    try:
+        for path in temp_dirs[1:]:
+            cluster.add_node(num_cpus=1, temp_dir=path)
+        cluster.wait_for_nodes()
+        forced = singer(project, "run", "eval_bc@centroid", "--force", "eval_bc@centroid", "profile=tiny",
+                        "executor=ray", f"executor.address={cluster.address}", "--json")
+        row = {r["stage"]: r for r in json.loads(forced.stdout)}["eval_bc@centroid"]
+        assert row["status"] == "ran" and row["key"] == local  # the executor is not in the key
+        rerun = json.loads((project / "artifacts" / "actions" / f"{local}.json").read_text())
+        assert rerun["outputs"]["episodes"]["hash"] == record["outputs"]["episodes"]["hash"]
+    finally:
+        cluster.shutdown()
+        if before is not None:
+            address_file.write_text(before)
+        for path in temp_dirs:
+            shutil.rmtree(path, ignore_errors=True)
