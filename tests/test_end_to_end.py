@@ -338,6 +338,7 @@ def test_leaving_stages_out_reruns_only_the_evaluation_and_report_without_them(t
     assert set(again.values()) == {"cached"}
 
 
+@pytest.mark.heavy
 def test_an_evaluation_stage_on_a_three_node_ray_cluster_flies_the_local_pools_episodes(tiny_run, tmp_path):
     """A head and two worker nodes (one CPU each, each with its own temp dir) on this machine:
     the same evaluation stage, forced, gives the very episodes the local pool gave."""

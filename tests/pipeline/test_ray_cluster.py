@@ -446,6 +446,7 @@ def test_workers_read_their_own_nodes_copies(world, cluster):
 
 
 # ---- (b) a worker node lost mid-map ------------------------------------------------------
+@pytest.mark.heavy
 def test_map_survives_losing_a_node(world, cluster, tmp_path):
     beacon = tmp_path / "beacon"
     beacon.mkdir()

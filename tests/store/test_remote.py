@@ -136,6 +136,7 @@ def _remote_is_consistent(client, url: str) -> None:
             assert hashlib.sha256(body["Body"].read()).hexdigest() == out["hash"]
 
 
+@pytest.mark.heavy
 def test_a_push_killed_at_any_moment_leaves_nothing_a_pull_would_trust(toy, tmp_path, remote_env, s3_server):
     url, remote = remote_env
     bucket, prefix = split_url(url)
@@ -248,6 +249,7 @@ def test_verify_remote_samples_and_finds_a_corrupt_object(toy, tmp_path, remote_
     assert singer_in(toy, tmp_path / "a", "verify", "--remote", *remote, "--sample", "0", check=2).returncode == 2
 
 
+@pytest.mark.heavy
 def test_a_remote_that_dies_mid_run_leaves_the_run_going_locally_and_nothing_partial(toy, tmp_path, monkeypatch):
     """Its own server (the module's must live on): stopped while `rounds` sleeps, then
     restarted from the same data to look at what the run left there."""
