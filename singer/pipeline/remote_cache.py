@@ -94,13 +94,10 @@ class RemoteCache:
         if not (self.fetch_enabled and self.alive):
             return None
         from singer.store.remote import RemoteError
-        from singer.store.sync import record_blobs
+        from singer.store.sync import servable
 
         try:
-            record = self.remote.read_record(key)
-            if not record or record.get("status") != "ok" or record.get("key") != key:
-                return None
-            return record if all(self.remote.has_object(d) for d in record_blobs(record)) else None
+            return servable(self.remote, key)[0]
         except RemoteError as error:
             self._lost(error)
             return None

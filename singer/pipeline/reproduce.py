@@ -139,7 +139,7 @@ def reproduce(project, target: str, *, keep: bool = False, echo=None, err=None, 
         sub_project = Project(project.root, list(project.overrides), store=scratch)
         sub_project.jobs = 1  # in this process, against the scratch store
         # publish=False: the project's publish folders keep showing the cached run.
-        runner = Runner(sub_project, echo=echo or (lambda line: None), err=err or (lambda line: None), publish=False)
+        runner = Runner(sub_project, echo=echo or (lambda line: None), err=err or (lambda line: None), publish=False, remote=False)
         result = {r.stage: r for r in runner.run([name])}[name]
         error = None
         if result.status == "failed":  # e.g. hidden state that makes the stage fail this time

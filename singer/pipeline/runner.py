@@ -25,7 +25,7 @@ class Runner:
     """Runs stages of one Project, printing one line per stage."""
 
     def __init__(self, project: Project, echo: Callable[[str], None] | None = None, err: Callable[[str], None] | None = None,
-                 publish: bool = True):
+                 publish: bool = True, remote: bool = True):
         self.project = project
         self.store = project.store
         self.echo = echo or (lambda line: print(line, flush=True))
@@ -33,7 +33,8 @@ class Runner:
         self.publish = publish  # copy outputs to `publish` folders (off for a scratch recomputation)
         from singer.pipeline.remote_cache import RemoteCache
 
-        self.remote = RemoteCache.for_project(project, err=self.err) if publish else None
+        # `remote`: off for a scratch recomputation (reproduce), which must compute, not download
+        self.remote = RemoteCache.for_project(project, err=self.err) if remote else None
 
     def run(self, targets: list[str] | None = None, force: list[str] | None = None) -> list[StageResult]:
         spec = self.project.spec

@@ -129,6 +129,22 @@ def push(store: Store, remote: Remote, keys: list[str], *, substeps: bool = True
 
 
 # ---- fetch / pull ------------------------------------------------------------------------
+def servable(remote: Remote, key: str, have=lambda digest: False) -> tuple[dict | None, str | None]:
+    """The remote's record for `key` when it may be served: a successful run of that key whose
+    every output blob is on the remote (blobs `have` says are here already need not be).
+    Else (None, why), the reason None when the remote simply has no record."""
+    record = remote.read_record(key)
+    if record is None:
+        return None, None
+    if record.get("status") != "ok" or record.get("key") != key:
+        return None, f"remote record {key[:12]} is not a successful run of that key: not used"
+    missing = [d for d in record_blobs(record) if not have(d) and not remote.has_object(d)]
+    if missing:
+        return None, (f"remote record {key[:12]} names blobs the remote does not have "
+                      f"({', '.join(d[:12] for d in missing)}): not served")
+    return record, None
+
+
 def fetch_record(store: Store, remote: Remote, key: str, report: Transfer | None = None,
                  substeps: bool = False) -> dict | None:
     """Bring the remote's complete record for `key` into the local store: every blob checked
@@ -139,20 +155,12 @@ def fetch_record(store: Store, remote: Remote, key: str, report: Transfer | None
     if store.record_complete(local):
         report.present.append(key)
         return local
-    record = remote.read_record(key)
+    record, problem = servable(remote, key, have=store.has_object)
+    if problem:
+        report.problems.append(problem)
     if record is None:
         return None
-    if record.get("status") != "ok" or record.get("key") != key:
-        report.problems.append(f"remote record {key[:12]} is not a successful run of that key: not used")
-        return None
-    blobs = record_blobs(record)
-    needed = [d for d in blobs if not store.has_object(d)]
-    missing = [d for d in needed if not remote.has_object(d)]
-    if missing:
-        report.problems.append(f"remote record {key[:12]} names blobs the remote does not have "
-                               f"({', '.join(d[:12] for d in missing)}): not served")
-        return None
-    for digest in needed:
+    for digest in [d for d in record_blobs(record) if not store.has_object(d)]:
         if not _download(store, remote, digest, report):
             return None
     log = record.get("log")

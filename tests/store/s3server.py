@@ -82,7 +82,22 @@ class S3Server:
                 time.sleep(0.5)
 
 
-def start_server(directory: Path, timeout_s: float = 90.0) -> S3Server:
+def start_server(directory: Path, timeout_s: float = 90.0, attempts: int = 3) -> S3Server:
+    """A server on fresh free ports; again on new ones if it exits at start (a port picked free
+    can be taken before the server binds it: another test's server starting at the same time)."""
+    for attempt in range(1, attempts + 1):
+        try:
+            return _start(directory, timeout_s)
+        except _ExitedAtStart as error:
+            if attempt == attempts:
+                pytest.fail(str(error))
+
+
+class _ExitedAtStart(Exception):
+    pass
+
+
+def _start(directory: Path, timeout_s: float) -> S3Server:
     ports = {name: _free_port() for name in ("master.port", "master.port.grpc", "volume.port", "volume.port.grpc",
                                              "filer.port", "filer.port.grpc", "s3.port", "s3.port.grpc",
                                              "s3.port.iceberg", "s3.port.lance", "metricsPort")}
@@ -95,7 +110,10 @@ def start_server(directory: Path, timeout_s: float = 90.0) -> S3Server:
     deadline = time.monotonic() + timeout_s
     while time.monotonic() < deadline:
         if process.poll() is not None:
-            pytest.fail(f"SeaweedFS exited {process.returncode} at start: {(directory / 'weed.log').read_text()[-2000:]}")
+            text = (directory / "weed.log").read_text()
+            fatal = [line for line in text.splitlines() if line.startswith("F") or "address already in use" in line]
+            raise _ExitedAtStart(f"SeaweedFS exited {process.returncode} at start: {' | '.join(fatal[:3])} ... "
+                                 f"{text[-1500:]}")
         try:
             urllib.request.urlopen(endpoint + "/", timeout=1)
             break
