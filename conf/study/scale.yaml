@@ -27,6 +27,7 @@ params:
   stratum: seed
   regime: seen
   perception: learned
+  protocols: [paper_text, reference]
   bootstrap_resamples: 2000
   bootstrap_seed: 0
   comparisons:                 # [A, B, regime] at every point
