@@ -28,6 +28,10 @@ free: upper bounds of what faster compositing alone, or any renderer, could reac
 quarter of its Gaussian density (`scene.density`): what a coarser level of detail for the 64x36 view would
 buy. Its images differ from the default room's, so it is a what-if, not the goal's row.
 
+`runtimes`: one flight worker (everything on one thread, as the stages' pool runs it) with each
+`rollout.runtime` (torch eager, or both networks on ONNX Runtime), at every B, and ONNX
+Runtime's speed-up per B.
+
 Every row first flies one untimed batch of its size: the first batch of a new size grows the
 renderer's scratch and makes oneDNN build primitives for the new shape.
 """
@@ -45,10 +49,12 @@ GOALS = {
 BEFORE_STEPS_PER_S = 87.0  # the one-episode loop (fly_policy) before batching, same machine
 
 
-def _world(width: int, height: int, threads: int, max_steps: int, seed: int = 0, density: float = 1.0):
+def _world(width: int, height: int, threads: int, max_steps: int, seed: int = 0, density: float = 1.0,
+           runtime: str = "torch"):
     """(fly(size, timings) -> steps): the room (built at `density`), an untrained SV-Net and
     the learned segmenter; torch gets as many threads as the renderer (`threads`) unless
-    `fly` is told otherwise."""
+    `fly` is told otherwise. `runtime` "onnx": both networks exported and run by ONNX Runtime
+    on one thread (`rollout.runtime: onnx`, as a flight worker runs them)."""
     import torch
 
     from singer.learn.rollout import fly_policy_batch
@@ -70,6 +76,10 @@ def _world(width: int, height: int, threads: int, max_steps: int, seed: int = 0,
     renderer = SplatRenderer(scene, camera, threads=threads)
     backend = make_heatmap_backend("learned", label_names=list(scene.label_names), segmenter=build_segmenter())
     model = SVNet(SVNetConfig(image_size=(width, height))).eval()
+    if runtime == "onnx":
+        from singer.policy.onnx_loop import OnnxPolicyNet, onnx_heatmap_backend
+
+        model, backend = OnnxPolicyNet(model), onnx_heatmap_backend(backend, width, height)
     region = np.asarray(scene.start_regions["seen"], dtype=np.float64)
     rng = np.random.default_rng(seed)
 
@@ -210,8 +220,21 @@ def _two_workers(size: int, width: int, height: int, max_steps: int, steps_per_r
     return {"steps": steps, "wall_s": round(wall, 2), "steps_per_s": round(steps / wall, 1)}
 
 
+def _runtimes(width: int, height: int, max_steps: int, steps_per_run: int, batch_sizes) -> dict:
+    """Steps/s of one flight worker (renderer, torch and ONNX Runtime on one thread each) with
+    each `rollout.runtime`, at each B, and ONNX Runtime's speed-up over torch per B."""
+    rows = {}
+    for runtime in ("torch", "onnx"):
+        fly = _world(width, height, 1, max_steps, runtime=runtime)
+        fly(4)
+        rows[runtime] = {str(size): _time_batches(fly, size, steps_per_run) for size in batch_sizes}
+    speedup = {b: round(rows["onnx"][b]["steps_per_s"] / rows["torch"][b]["steps_per_s"], 2) for b in rows["torch"]}
+    return {"threads": 1, **rows, "onnx_speedup": speedup}
+
+
 def main(width: int = 64, height: int = 36, batch_sizes=(1, 8, 32, 64), steps_per_run: int = 3000,
          max_steps: int = 60, threads: int = 2, worker_batches=(8, 32)) -> dict:
+    runtimes = _runtimes(width, height, max_steps, steps_per_run // 2, batch_sizes)
     fly = _world(width, height, threads, max_steps)
     fly(4)  # warm-up: JIT, first calls
     rows = {str(size): _time_batches(fly, size, steps_per_run) for size in batch_sizes}
@@ -227,7 +250,7 @@ def main(width: int = 64, height: int = 36, batch_sizes=(1, 8, 32, 64), steps_pe
             "best_two_workers_steps_per_s": workers[best_workers]["steps_per_s"] if best_workers else None,
             "b1_steps_per_s": rows.get("1", {}).get("steps_per_s"), "before_steps_per_s": BEFORE_STEPS_PER_S,
             "top_steps_per_s": top, "ceiling": ceiling,
-            "gaussians": int(fly.scene.means.shape[0]), "coarser_scenes": coarser}
+            "gaussians": int(fly.scene.means.shape[0]), "coarser_scenes": coarser, "runtimes": runtimes}
 
 
 if __name__ == "__main__":

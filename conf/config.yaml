@@ -48,6 +48,8 @@ rollout:
   batch_size: 8              # drones flown in lockstep per batch (cut from the jobs sorted by identity): 8 keeps
                              # both workers busy on a DAgger round of 16 rollouts
   eval_batch_size: 32        # the same in evaluate (~180 flights per policy): bigger batches, ~25 % more steps/s
+  runtime: torch             # the networks' engine in every flight (dagger, failures, evaluate): torch | onnx
+                             # (ONNX Runtime: docs/deploy.md, "ONNX Runtime in the loop")
 
 camera:
   width: 64                  # policy input resolution; renders for the policy use it

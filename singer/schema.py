@@ -86,6 +86,7 @@ class Rollout:
     # identity, so this value (not the worker count) decides which episodes share a batch.
     batch_size: int = _ge(1)
     eval_batch_size: int = _ge(1)  # the same for the evaluate stage, which flies many more
+    runtime: Literal["torch", "onnx"] = field()  # the networks' engine in a flight: singer.learn.world.RUNTIMES
 
 
 @dataclass

@@ -17,7 +17,8 @@ def job_base(ctx, perception_kind: str, weights, config) -> dict:
     return {"world": WorldPaths(**world_paths(ctx)), "perception": PerceptionPaths(**perception_paths(ctx, perception_kind)),
             "policy": PolicyPaths(str(weights), str(config)),
             "image_size": (int(ctx.cfg.camera.width), int(ctx.cfg.camera.height)),
-            "sim": ctx.cfg.sim.to_dict(), "augment": ctx.cfg.augment.to_dict(), "mpc": ctx.cfg.expert.mpc.to_dict()}
+            "sim": ctx.cfg.sim.to_dict(), "augment": ctx.cfg.augment.to_dict(), "mpc": ctx.cfg.expert.mpc.to_dict(),
+            "runtime": str(ctx.cfg.rollout.runtime)}
 
 
 def fly(ctx, jobs: list, desc: str, batch_size: int | None = None) -> list[dict]:

@@ -17,8 +17,7 @@ from typing import Any
 import numpy as np
 
 from singer.learn.branches import interleaved_branches, perturbed_start, references_by_branch  # noqa: F401
-from singer.learn.world import (load_expert, load_field, load_heatmap_backend, load_policy_model, load_renderer,
-                                load_scene, rng_for)
+from singer.learn.world import load_expert, load_field, load_flight_networks, load_renderer, load_scene, rng_for
 
 
 @dataclass(frozen=True)
@@ -77,13 +76,14 @@ class PolicyJob:
     # An evaluation flight: it flies on after its outcome is decided until the reference horizon
     # (`reference_steps`) and returns its per-state trace, so any evaluation protocol can judge it.
     trace: bool = False
+    runtime: str = "torch"               # the networks' engine: torch or onnx (`rollout.runtime`)
     extra: dict = field(default_factory=dict)  # the caller's bookkeeping, carried along
 
     @property
     def fleet_key(self) -> tuple:
         """Jobs that may share a batch: one world, perception, policy, image size, expert and rules."""
         return (self.world, self.perception, self.policy, tuple(self.image_size), tuple(sorted(self.mpc.items())),
-                self.search_rule, self.arrival_rule)
+                self.search_rule, self.arrival_rule, self.runtime)
 
 
 # ---- starts ----------------------------------------------------------------------------
@@ -259,8 +259,9 @@ def _fly_group(jobs: list[PolicyJob]) -> list[dict]:
     width, height = first.image_size
     renderer = load_renderer(world.ply, world.meta, int(width), int(height))
     p = first.perception
-    backend = load_heatmap_backend(p.kind, p.ply, p.meta, p.seg_weights, p.seg_config, p.clipseg_path, p.embeddings)
-    model = load_policy_model(first.policy.weights, first.policy.config)
+    model, backend = load_flight_networks(first.runtime, first.policy.weights, first.policy.config,
+                                          (p.kind, p.ply, p.meta, p.seg_weights, p.seg_config, p.clipseg_path,
+                                           p.embeddings), int(width), int(height))
     episodes, references, plants, executes, factors = [], [], [], [], []
     for job in jobs:
         ref = Reference(t=np.asarray(job.ref_t), x=np.asarray(job.ref_x), u=np.asarray(job.ref_u))

@@ -73,22 +73,15 @@ def fly_policy(episode, runtime, backend, query: str, *, expert=None, reference=
                             keep_images=[keep_images], keep_features=[keep_features])[0]
 
 
-# The fewest rows a batch's perception and policy forwards run on once episodes finish.
-# PyTorch's CPU convolution hands a batch of 16 or more to oneDNN at any thread count (below
-# that, 1x1 kernels on one thread and tiny inputs take its own im2col path, whose sums round
-# differently), and oneDNN, as measured here, computes each row the same whatever the batch
-# size. So a running row's heatmap and command keep the bits of the full batch
-# (docs/simulation.md, "Less work per frame").
-MIN_FORWARD_ROWS = 16
-
-
-def forward_rows(active: np.ndarray) -> np.ndarray:
+def forward_rows(active: np.ndarray, floor: int) -> np.ndarray:
     """The rows (sorted indices) the forwards run on this step: the running rows, padded with
-    the first finished ones up to `MIN_FORWARD_ROWS` (or the whole batch, if smaller). A pure
+    the first finished ones up to `floor` (or the whole batch, if smaller): the fewest rows the
+    engine computes with a row's bits independent of the batch (`min_forward_rows` of
+    `singer.policy.runtime.TorchPolicyNet` and `singer.policy.onnx_loop.OnnxPolicyNet`). A pure
     function of which rows still run, so results stay a function of batch membership."""
     active = np.asarray(active, bool)
     running = np.flatnonzero(active)
-    floor = min(active.size, MIN_FORWARD_ROWS)
+    floor = min(active.size, int(floor))
     if running.size >= floor:
         return running
     return np.sort(np.concatenate([running, np.flatnonzero(~active)[:floor - running.size]]))
@@ -120,8 +113,10 @@ def fly_policy_batch(episodes, model, backend, queries, *, renderer=None, expert
     each episode's own renderer. `references[i]` (or None) is what the expert tracks for row
     i: rows with one, when `expert` is given, are labeled. Lists are per row. A finished
     episode leaves the batch: it is no longer rendered or stepped, and the perception and
-    policy forwards drop it once at least `MIN_FORWARD_ROWS` rows remain (`forward_rows`), so
-    no running row's result depends on when the others end.
+    policy forwards drop it once at least the engine's `min_forward_rows` remain
+    (`forward_rows`), so no running row's result depends on when the others end. `model`: an
+    SVNet (torch) or `singer.policy.onnx_loop.OnnxPolicyNet` (ONNX Runtime); the backend's
+    segmenter runs on whichever engine it was built with.
     `timings`, if given, accumulates seconds per part (render, heatmap, features, policy,
     expert, step). `arrival_rule` (a `singer.policy.arrival.ArrivalRule`), for a policy with
     an arrival output: a row whose probability stays above the threshold for the rule's
@@ -197,7 +192,7 @@ def fly_policy_batch(episodes, model, backend, queries, *, renderer=None, expert
         if weights is not None:
             weights[rows] = weight_rows
         t1 = clock()
-        fwd = forward_rows(active)
+        fwd = forward_rows(active, runtime.min_forward_rows)
         sel = slice(None) if fwd.size == size else fwd  # the whole batch: views, not copies
         heat_fwd = backend.heatmaps_rows(rgb[sel], None if weights is None else weights[sel],
                                          queries if fwd.size == size else [queries[i] for i in fwd])

@@ -126,14 +126,18 @@ class PolicyBatchRuntime:
     `PolicyRuntime` does.
     """
 
-    def __init__(self, model: SVNet, size: int, device: str = "cpu") -> None:
-        if not isinstance(model, SVNet):
-            raise TypeError(f"PolicyBatchRuntime expects an SVNet, got {type(model).__name__}")
+    def __init__(self, model, size: int, device: str = "cpu") -> None:
+        """`model`: an SVNet (run in torch) or an engine with the same forward
+        (`singer.policy.onnx_loop.OnnxPolicyNet`)."""
+        if isinstance(model, SVNet):
+            self.net = TorchPolicyNet(model, device)
+        elif hasattr(model, "forward") and hasattr(model, "min_forward_rows"):
+            self.net = model
+        else:
+            raise TypeError(f"PolicyBatchRuntime expects an SVNet or a policy engine, got {type(model).__name__}")
         if int(size) < 1:
             raise ValueError(f"batch size must be >= 1, got {size}")
-        self.device = torch.device(device)
-        self.model = inference_layout(model.to(self.device).eval())
-        self.config = model.config
+        self.config = self.net.config
         self.size = int(size)
         self._histories = [HistoryBuffer() for _ in range(self.size)]
         self._last_command: list[np.ndarray | None] = [None] * self.size
@@ -145,7 +149,13 @@ class PolicyBatchRuntime:
 
     @property
     def has_arrival(self) -> bool:
-        return self.model.arrival is not None
+        return self.net.has_arrival
+
+    @property
+    def min_forward_rows(self) -> int:
+        """The fewest rows a forward may run on without changing a row's bits
+        (`singer.learn.rollout.forward_rows`)."""
+        return self.net.min_forward_rows
 
     def reset(self, row: int, state, t: float = 0.0) -> None:
         self._histories[row].reset(state, t)
@@ -203,23 +213,11 @@ class PolicyBatchRuntime:
                 self._histories[row].push(float(ts[row]), state, self._last_command[row])
             self._history_rows[row] = self._histories[row].features()
 
-        def tensor(x):
-            return torch.as_tensor(np.asarray(x, dtype=np.float32), device=self.device)
-
         every = rows.size == b
         pick = (lambda x: x) if every else (lambda x: x[rows])  # noqa: E731 (no copy for the full batch)
-        with torch.no_grad():
-            features = self.model.command_features(
-                images_to_tensor(pick(images)).to(self.device), tensor(vision_state_from(pick(states))),
-                tensor(command_state_from(pick(states))), tensor(pick(self._history_rows)),
-                tensor(pick(centroids)) if self.config.centroid else None)
-            out = self.model.command(features)
-            arrival = None
-            if self.model.arrival is not None:
-                logit = self.model.arrival(features).squeeze(-1)
-                arrival = torch.sigmoid(logit.double()).to("cpu").numpy()
-        out = out.to("cpu").double().numpy()
-        features = features.to("cpu").numpy()
+        out, features, arrival = self.net.forward(
+            pick(images), vision_state_from(pick(states)), command_state_from(pick(states)), pick(self._history_rows),
+            pick(centroids) if self.config.centroid else None)
         if not every:
             out, features, arrival = _scatter(out, rows, b), _scatter(features, rows, b), _scatter(arrival, rows, b)
         self.last_arrival = arrival
@@ -229,6 +227,39 @@ class PolicyBatchRuntime:
         for row in np.flatnonzero(live):
             self._last_command[row] = commands[row].copy()
         return commands, features
+
+
+class TorchPolicyNet:
+    """SV-Net's batched forward in torch eager (the reference engine of the flights)."""
+
+    engine = "torch"
+    # PyTorch's CPU convolution hands a batch of 16 or more to oneDNN at any thread count
+    # (below that, 1x1 kernels on one thread and tiny inputs take its own im2col path, whose
+    # sums round differently), and oneDNN, as measured here, computes each row the same
+    # whatever the batch size (docs/simulation.md, "Less work per frame").
+    min_forward_rows = 16
+
+    def __init__(self, model: SVNet, device: str = "cpu") -> None:
+        self.device = torch.device(device)
+        self.model = inference_layout(model.to(self.device).eval())
+        self.config = model.config
+        self.has_arrival = model.arrival is not None
+
+    def forward(self, images, vision_state, command_state, history, centroid):
+        """(raw commands (R, 4) float64, head inputs (R, F) float32, arrival probabilities (R,) or None)."""
+        def tensor(x):
+            return torch.as_tensor(np.asarray(x, dtype=np.float32), device=self.device)
+
+        with torch.no_grad():
+            features = self.model.command_features(
+                images_to_tensor(images).to(self.device), tensor(vision_state), tensor(command_state), tensor(history),
+                tensor(centroid) if self.config.centroid else None)
+            out = self.model.command(features)
+            arrival = None
+            if self.model.arrival is not None:
+                logit = self.model.arrival(features).squeeze(-1)
+                arrival = torch.sigmoid(logit.double()).to("cpu").numpy()
+        return out.to("cpu").double().numpy(), features.to("cpu").numpy(), arrival
 
 
 def _scatter(values: np.ndarray | None, rows: np.ndarray, size: int) -> np.ndarray | None:

@@ -193,22 +193,22 @@ def test_search_convention_labels_turn_until_the_target_is_confirmed(world):
 
 
 def test_forward_rows_pads_the_running_rows_with_the_first_finished_ones():
-    from singer.learn.rollout import MIN_FORWARD_ROWS, forward_rows
+    from singer.learn.rollout import forward_rows
 
     active = np.zeros(32, bool)
     active[[3, 20, 31]] = True
-    rows = forward_rows(active)
-    assert rows.size == MIN_FORWARD_ROWS and np.all(np.diff(rows) > 0)
+    rows = forward_rows(active, 16)
+    assert rows.size == 16 and np.all(np.diff(rows) > 0)
     assert set(np.flatnonzero(active)) <= set(rows.tolist())
     assert rows.tolist() == sorted([0, 1, 2, 4, 5, 6, 7, 8, 9, 10, 11, 12, 13, 3, 20, 31])
     active[:24] = True
-    np.testing.assert_array_equal(forward_rows(active), np.flatnonzero(active))  # enough rows run
+    np.testing.assert_array_equal(forward_rows(active, 16), np.flatnonzero(active))  # enough rows run
     small = np.array([False, True, False, False])
-    np.testing.assert_array_equal(forward_rows(small), np.arange(4))  # a batch under the floor keeps its shape
+    np.testing.assert_array_equal(forward_rows(small, 16), np.arange(4))  # a batch under the floor keeps its shape
 
 
 def test_finished_rows_leave_the_forwards_without_changing_the_running_ones(world, monkeypatch):
-    import singer.learn.rollout as rollout
+    from singer.policy.runtime import TorchPolicyNet
 
     scene, _, _, renderer, backend, model = world
     torch.set_num_threads(1)
@@ -230,7 +230,7 @@ def test_finished_rows_leave_the_forwards_without_changing_the_running_ones(worl
         return logs, list(forwarded)
 
     compact, rows_compact = fly()
-    monkeypatch.setattr(rollout, "MIN_FORWARD_ROWS", 10**6)  # every step forwards the whole batch
+    monkeypatch.setattr(TorchPolicyNet, "min_forward_rows", 10**6)  # every step forwards the whole batch
     full, rows_full = fly()
     assert set(rows_full) == {20}
     assert rows_compact[:2] == [20, 20] and set(rows_compact[2:]) == {16}
@@ -272,3 +272,43 @@ def test_a_declaration_after_the_decision_ends_the_flight_without_declaring(worl
     # Decided at its limit (2 steps), flying on when the policy declares on its 4th look.
     assert not log.declared and log.declared_step == -1 and log.decided_steps == 2
     assert len(log.times) == 3 and ep.ended_by == "declared" and log.trace["end"] == "declared"
+
+
+def test_onnx_flights_keep_a_rows_bits_without_padding_and_follow_torchs(world):
+    """rollout.runtime = onnx: a row flies the same alone, beside others, and beside rows that end
+    early (ONNX Runtime computes a row the same at any batch size, so no padding), and its
+    commands are torch's up to rounding."""
+    from singer.policy.onnx_loop import OnnxPolicyNet, onnx_heatmap_backend
+
+    scene, _, _, renderer, backend, model = world
+    torch.set_num_threads(1)
+    net, onnx_backend = OnnxPolicyNet(model), onnx_heatmap_backend(backend, WIDTH, HEIGHT)
+    assert onnx_backend.runner is not None and onnx_backend.kind == "learned"
+    forwarded = []
+    real = onnx_backend.heatmaps_rows
+
+    def counting(rgb, weights, queries):
+        forwarded.append(len(queries))
+        return real(rgb, weights, queries)
+
+    onnx_backend.heatmaps_rows = counting
+
+    def fly(ks, lengths):
+        episodes = [_episode(world, k, max_steps=n) for k, n in zip(ks, lengths)]
+        logs = fly_policy_batch(episodes, net, onnx_backend, [e.target.query for e in episodes], renderer=renderer)
+        return {k: log for k, log in zip(ks, logs)}
+
+    first = fly([0, 1, 2, 3], [25] * 4)
+    forwarded.clear()
+    other = fly([0, 1, 7, 8], [25, 25, 3, 25])
+    assert forwarded[:3] == [4, 4, 4] and forwarded[3] == 3  # the finished row left the forwards at once
+    alone = fly([1], [25])
+    for k in (0, 1):
+        _same(first[k], other[k])
+    _same(first[1], alone[1])
+    reference = _fly(world, [0, 1, 2, 3])
+    for k in (0, 1, 2, 3):
+        a, b = first[k].arrays(), reference[k].arrays()
+        np.testing.assert_allclose(a["policy_cmds"][0], b["policy_cmds"][0], atol=1e-4)  # the same first observation
+        n = min(len(a["true_states"]), len(b["true_states"]))
+        np.testing.assert_allclose(a["true_states"][:n, :3], b["true_states"][:n, :3], atol=0.1)

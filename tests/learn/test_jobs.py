@@ -61,6 +61,15 @@ def test_jobs_of_different_policies_never_share_a_batch():
     assert all(len({j.policy for j in g}) == 1 for g in groups)
 
 
+def test_jobs_flown_on_different_runtimes_never_share_a_batch():
+    refs = refs_for([3])
+    jobs = rollout_jobs(base(), refs, 3, "x", 0, 0, label=False) + rollout_jobs(
+        {**base(), "runtime": "onnx"}, refs, 3, "y", 0, 0, label=False)
+    groups, _ = group_jobs(jobs, 8)
+    assert sorted(len(g) for g in groups) == [3, 3]
+    assert all(len({j.runtime for j in g}) == 1 for g in groups)
+
+
 def test_two_jobs_with_one_identity_are_refused():
     jobs = rollout_jobs(base(), refs_for([2]), 2, "x", 0, 0, label=False)
     with pytest.raises(ValueError, match="identity"):
