@@ -10,6 +10,7 @@ episode's result depends on its job and its batch, never on the worker count or 
 
 from __future__ import annotations
 
+import functools
 import json
 from dataclasses import dataclass, field
 from typing import Any
@@ -17,7 +18,26 @@ from typing import Any
 import numpy as np
 
 from singer.learn.branches import interleaved_branches, perturbed_start, references_by_branch  # noqa: F401
-from singer.learn.world import load_expert, load_field, load_flight_networks, load_renderer, load_scene, rng_for
+from singer.learn.world import (load_expert, load_field, load_heatmap_backend, load_policy_model, load_renderer,
+                                load_scene, rng_for)
+
+RUNTIMES = ("torch", "onnx")  # `rollout.runtime`: the engine of the networks in a flight
+
+
+@functools.lru_cache(maxsize=8)
+def load_flight_networks(runtime: str, weights: str, config: str, perception: tuple, width: int, height: int):
+    """(policy, heatmap backend) as a flight runs them on `runtime`: "torch" (the SVNet and the
+    backend of `load_heatmap_backend(*perception)`) or "onnx" (both exported once per process
+    and run by ONNX Runtime on one thread: `singer.policy.onnx_loop`)."""
+    if runtime not in RUNTIMES:
+        raise ValueError(f"unknown rollout runtime {runtime!r}; known: {', '.join(RUNTIMES)}")
+    model = load_policy_model(weights, config)
+    backend = load_heatmap_backend(*perception)
+    if runtime == "torch":
+        return model, backend
+    from singer.policy.onnx_loop import OnnxPolicyNet, onnx_heatmap_backend
+
+    return OnnxPolicyNet(model), onnx_heatmap_backend(backend, width, height)
 
 
 @dataclass(frozen=True)

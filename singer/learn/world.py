@@ -77,22 +77,3 @@ def load_policy_model(weights: str, config: str):
     from singer.policy.io import load_policy
 
     return load_policy(Path(weights), Path(config)).eval()
-
-
-RUNTIMES = ("torch", "onnx")  # `rollout.runtime`: the engine of the networks in a flight
-
-
-@functools.lru_cache(maxsize=8)
-def load_flight_networks(runtime: str, weights: str, config: str, perception: tuple, width: int, height: int):
-    """(policy, heatmap backend) as a flight runs them on `runtime`: "torch" (the SVNet and the
-    backend of `load_heatmap_backend(*perception)`) or "onnx" (both exported once per process
-    and run by ONNX Runtime on one thread: `singer.policy.onnx_loop`)."""
-    if runtime not in RUNTIMES:
-        raise ValueError(f"unknown rollout runtime {runtime!r}; known: {', '.join(RUNTIMES)}")
-    model = load_policy_model(weights, config)
-    backend = load_heatmap_backend(*perception)
-    if runtime == "torch":
-        return model, backend
-    from singer.policy.onnx_loop import OnnxPolicyNet, onnx_heatmap_backend
-
-    return OnnxPolicyNet(model), onnx_heatmap_backend(backend, width, height)

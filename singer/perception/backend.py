@@ -108,36 +108,30 @@ class SimilarityBackend(HeatmapBackend):
 class LearnedBackend(HeatmapBackend):
     kind = "learned"
 
-    def __init__(self, model, text_encoder: TextEncoder, batch_size: int = 64, runner=None):
-        """`runner(rgb, query_embeds (B, D)) -> (B, H, W)`: another engine for the same
-        segmenter (`singer.policy.onnx_loop.OnnxSegmenter`); None runs it in torch."""
+    def __init__(self, model, text_encoder: TextEncoder, batch_size: int = 64):
         if batch_size <= 0:
             raise PerceptionConfigError(f"batch_size must be positive, got {batch_size}")
         self.model = model.eval()
         self.text_encoder = text_encoder
         self.batch_size = int(batch_size)
-        self.runner = runner
-
-    def _segment(self, rgb: np.ndarray, embeds: np.ndarray, batch_size: int) -> np.ndarray:
-        if self.runner is not None:
-            return self.runner(rgb, np.broadcast_to(embeds, (rgb.shape[0], embeds.shape[-1])))
-        from singer.perception.segmenter import segment
-
-        return segment(self.model, rgb, embeds, batch_size=batch_size)
 
     def heatmaps(self, rgb, label_weights, query):
+        from singer.perception.segmenter import segment
+
         rgb = _check_rgb(rgb)
         query = _check_query(query)
-        return self._segment(rgb, self.text_encoder.embed_one(query), self.batch_size)
+        return segment(self.model, rgb, self.text_encoder.embed_one(query), batch_size=self.batch_size)
 
     def heatmaps_rows(self, rgb, label_weights, queries):
+        from singer.perception.segmenter import segment
+
         rgb = _check_rgb(rgb)
         queries = [_check_query(q) for q in queries]
         if len(queries) != rgb.shape[0]:
             raise PerceptionConfigError(f"heatmaps_rows needs one query per frame, got {len(queries)} for {rgb.shape[0]}")
         embeds = {q: self.text_encoder.embed_one(q) for q in set(queries)}
         # One forward for the whole batch, each frame with its own query embedding.
-        return self._segment(rgb, np.stack([embeds[q] for q in queries]), max(self.batch_size, len(queries)))
+        return segment(self.model, rgb, np.stack([embeds[q] for q in queries]), batch_size=max(self.batch_size, len(queries)))
 
 
 class ClipSegHeatmapBackend(HeatmapBackend):

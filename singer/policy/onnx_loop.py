@@ -21,6 +21,7 @@ the forwards on the running rows only, with no padding (`MIN_FORWARD_ROWS = 1`).
 
 from __future__ import annotations
 
+import functools
 import tempfile
 from pathlib import Path
 
@@ -149,5 +150,34 @@ def onnx_heatmap_backend(backend, width: int, height: int, threads: int = 1):
 
     if not isinstance(backend, LearnedBackend):
         return backend
-    return LearnedBackend(backend.model, backend.text_encoder, batch_size=backend.batch_size,
-                          runner=OnnxSegmenter(backend.model, width, height, threads))
+    return _onnx_backend_class()(backend, OnnxSegmenter(backend.model, width, height, threads))
+
+
+@functools.lru_cache(maxsize=1)
+def _onnx_backend_class():
+    """`LearnedBackend` with its forwards on ONNX Runtime (the same checks, the same embeddings).
+    A subclass here, not a switch in singer.perception: the stages that never fly a policy keep
+    their code, hence their keys."""
+    from singer.perception.backend import LearnedBackend, _check_query, _check_rgb
+    from singer.perception.errors import PerceptionConfigError
+
+    class OnnxLearnedBackend(LearnedBackend):
+        def __init__(self, backend: LearnedBackend, runner: OnnxSegmenter) -> None:
+            super().__init__(backend.model, backend.text_encoder, batch_size=backend.batch_size)
+            self.runner = runner
+
+        def heatmaps(self, rgb, label_weights, query):
+            rgb = _check_rgb(rgb)
+            embed = self.text_encoder.embed_one(_check_query(query))
+            return self.runner(rgb, np.broadcast_to(embed, (rgb.shape[0], embed.shape[-1])))
+
+        def heatmaps_rows(self, rgb, label_weights, queries):
+            rgb = _check_rgb(rgb)
+            queries = [_check_query(q) for q in queries]
+            if len(queries) != rgb.shape[0]:
+                raise PerceptionConfigError(f"heatmaps_rows needs one query per frame, got {len(queries)} for "
+                                            f"{rgb.shape[0]}")
+            embeds = {q: self.text_encoder.embed_one(q) for q in set(queries)}
+            return self.runner(rgb, np.stack([embeds[q] for q in queries]))
+
+    return OnnxLearnedBackend

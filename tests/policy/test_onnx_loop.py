@@ -85,7 +85,7 @@ def test_the_loop_segmenter_matches_torch_and_keeps_a_rows_bits():
 
 
 def test_an_unknown_runtime_is_refused():
-    from singer.learn.world import load_flight_networks
+    from singer.learn.jobs import load_flight_networks
 
     with pytest.raises(ValueError, match="unknown rollout runtime 'tensorrt'"):
         load_flight_networks("tensorrt", "w", "c", ("learned",), WIDTH, HEIGHT)
