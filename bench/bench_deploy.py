@@ -6,6 +6,10 @@ steps. Both sides run the same architecture with the same weights (random ones: 
 not depend on their values) exported by `singer.policy.export.export_pilot`. Also: the ONNX
 files' sizes, and the peak memory of a process that only loads and flies the pilot.
 Goal: the whole step at least 3x faster than torch eager.
+
+`onnx_runtime_int8`: the same step with both graphs quantized to int8 (`export-policy --int8`,
+calibrated on 256 of the frames), interleaved with the other two; its speed-ups against torch
+eager and against the fp32 graphs, and its file sizes.
 """
 
 from __future__ import annotations
@@ -45,6 +49,22 @@ def _percentiles(times: list[float]) -> dict:
     return {"median_ms": round(float(np.median(ms)), 3), "p99_ms": round(float(np.percentile(ms, 99)), 3)}
 
 
+def _int8_pilot(root: Path, frames: np.ndarray, state: np.ndarray):
+    """The pilot quantized to int8 (`singer export-policy --int8`'s quantizer), calibrated on
+    256 of the bench's frames: latency depends on the graph, not on the calibrated ranges."""
+    from deploy_helpers import QUERIES
+
+    from singer.deploy import Pilot
+    from singer.policy.quantize import quantize_pilot
+
+    n = 256
+    calibration = {"rgb": frames[:n], "states": np.repeat(state[None], n, axis=0),
+                   "histories": np.random.default_rng(1).normal(size=(n, 75)).astype(np.float32),
+                   "queries": [QUERIES[i % len(QUERIES)] for i in range(n)]}
+    quantize_pilot(root / "pilot", root / "int8", calibration)
+    return Pilot.from_dir(root / "int8", threads=1)
+
+
 def main() -> dict:
     import torch
 
@@ -81,11 +101,17 @@ def main() -> dict:
     def onnx_step(frame, t):
         return pilot.act(frame, state, "green clock", t=t)
 
+    int8 = _int8_pilot(root, frames, state)
+
+    def int8_step(frame, t):
+        return int8.act(frame, state, "green clock", t=t)
+
     out: dict = {}
-    sides = {"torch_eager": torch_step, "onnx_runtime": onnx_step}
+    sides = {"torch_eager": torch_step, "onnx_runtime": onnx_step, "onnx_runtime_int8": int8_step}
     times: dict[str, list[float]] = {name: [] for name in sides}
     runtime.reset(state, 0.0)
     pilot.reset(state, 0.0)
+    int8.reset(state, 0.0)
     with torch.inference_mode():
         # Interleaved, step by step, so drifts of the machine (clock, caches, neighbours) fall on both.
         for k, frame in enumerate(frames):
@@ -98,7 +124,10 @@ def main() -> dict:
         out[name] = _percentiles(times[name])
     out["speedup_median"] = round(out["torch_eager"]["median_ms"] / out["onnx_runtime"]["median_ms"], 2)
     out["onnx_step_vs_20hz_budget"] = round(out["onnx_runtime"]["p99_ms"] / 50.0, 4)
+    out["int8_speedup_median"] = round(out["torch_eager"]["median_ms"] / out["onnx_runtime_int8"]["median_ms"], 2)
+    out["int8_vs_fp32_onnx_median"] = round(out["onnx_runtime"]["median_ms"] / out["onnx_runtime_int8"]["median_ms"], 2)
     out["files_kb"] = {p.name: round(p.stat().st_size / 1024, 1) for p in sorted((root / "pilot").iterdir())}
+    out["files_kb_int8"] = {p.name: round(p.stat().st_size / 1024, 1) for p in sorted((root / "int8").iterdir())}
     peak = subprocess.run([sys.executable, "-c", _PEAK, str(root / "pilot")], capture_output=True, text=True,
                           env={"PYTHONPATH": str(REPO), "PATH": "/usr/bin:/bin"})
     if peak.returncode != 0:

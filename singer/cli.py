@@ -10,7 +10,7 @@
     singer push [TARGET ...] [OVERRIDE ...] [--no-substeps] [--json]   (to store.remote)
     singer pull [TARGET ...] [OVERRIDE ...] [--no-substeps] [--json]
     singer export TARGET PATH [OVERRIDE ...] [--latest | --key KEY]
-    singer export-policy TARGET DIR [OVERRIDE ...] [--latest | --key KEY]   (ONNX + manifest, docs/deploy.md)
+    singer export-policy TARGET DIR [OVERRIDE ...] [--latest | --key KEY] [--int8]   (ONNX + manifest, docs/deploy.md)
     singer fly --pilot DIR --out PATH [OVERRIDE ...] [--batch-size N]   (the seen starts, flown with the export)
     singer study [NAME] [OVERRIDE ...] [--members A,B] [--publish DIR] [--json]   (conf/study/NAME.yaml, default "default")
     singer render ...            (delegates to singer.sim.render_cli.main)
@@ -323,10 +323,25 @@ def cmd_export_policy(args) -> int:
               "segmenter_key": seg["key"], "eval_backend": backend, "artifacts": artifacts}
     from singer.policy.export import ExportError, export_pilot_files
 
+    calibration = None
+    if args.int8:
+        if args.calibration_frames < 1:
+            raise PipelineError(f"--calibration-frames must be at least 1, got {args.calibration_frames}")
+        augment = _upstream(store, record, "augment")
+        if augment is None or "samples" not in augment.get("outputs", {}):
+            raise PipelineError(f"{target.stage} (key {record['key'][:12]}) was not trained on an augment run in this "
+                                f"store: no frames of the run to calibrate the int8 graphs on")
+        calibration = (augment, store.object_path(augment["outputs"]["samples"]["hash"]))
     try:
-        manifest = export_pilot_files(dest, policy_weights=path(record, "weights"), policy_config=policy_config,
-                                      segmenter_weights=path(seg, "weights"), segmenter_config=path(seg, "config"),
-                                      embeddings=path(seg, "embeddings"), queries=queries, source=source)
+        if calibration is None:
+            manifest = export_pilot_files(dest, policy_weights=path(record, "weights"), policy_config=policy_config,
+                                          segmenter_weights=path(seg, "weights"), segmenter_config=path(seg, "config"),
+                                          embeddings=path(seg, "embeddings"), queries=queries, source=source)
+        else:
+            manifest = _export_int8(dest, calibration, args.calibration_frames, image_size,
+                                    dict(policy_weights=path(record, "weights"), policy_config=policy_config,
+                                         segmenter_weights=path(seg, "weights"), segmenter_config=path(seg, "config"),
+                                         embeddings=path(seg, "embeddings"), queries=queries, source=source))
     except ExportError as error:
         raise PipelineError(str(error)) from None
     for name, part in (("segmenter", manifest["perception"]["segmenter"]), ("policy", manifest["policy"])):
@@ -335,8 +350,40 @@ def cmd_export_policy(args) -> int:
               f"probe |onnx - torch| <= {part['probe_max_abs_difference']:.2g}{fallback}")
     for name, entry in manifest["files"].items():
         print(f"{name}  {entry['sha256'][:12]}  {entry['bytes']} B")
+    if "quantization" in manifest:
+        q = manifest["quantization"]
+        diff = q["calibration_max_abs_difference"]
+        print(f"int8: {q['method']}, {q['calibration']['frames']} calibration frames of "
+              f"augment (key {q['calibration']['augment_key'][:12]}); on them |int8 - fp32| <= "
+              f"{diff['heatmap']:.3g} (heatmap), {diff['command_same_inputs']:.3g} (command, same inputs)")
     print(f"{target.stage} (key {record['key'][:12]}) -> {dest}/ (manifest.json)")
     return 0
+
+
+def _export_int8(dest: Path, calibration: tuple, frames: int, image_size: list, export_args: dict) -> dict:
+    """The fp32 export into a scratch folder beside `dest`, then its int8 quantization into
+    `dest` (singer.policy.quantize), calibrated on `frames` frames of the augment run."""
+    import shutil
+    import tempfile
+
+    from singer.policy.export import export_pilot_files
+    from singer.policy.quantize import QuantizeError, calibration_from_samples, quantize_pilot
+
+    augment, samples = calibration
+    dest.parent.mkdir(parents=True, exist_ok=True)
+    scratch = Path(tempfile.mkdtemp(prefix=f".{dest.name}.fp32-", dir=dest.parent))
+    try:
+        export_pilot_files(scratch / "fp32", **export_args)
+        width, height = (int(v) for v in image_size)
+        try:
+            frames_in = calibration_from_samples(samples, width, height, frames)
+            return quantize_pilot(scratch / "fp32", dest, frames_in,
+                                  calibration_source={"augment_key": augment["key"], "table": "augment.samples",
+                                                      "selection": "rows evenly spaced over the table's order"})
+        except QuantizeError as error:
+            raise PipelineError(str(error)) from None
+    finally:
+        shutil.rmtree(scratch, ignore_errors=True)
 
 
 # ---- fly ---------------------------------------------------------------------------------
@@ -423,8 +470,12 @@ def cmd_fly(args) -> int:
         onnx_only = sum(a == "success" and b != "success" for a, b in pairs)
         torch_only = sum(a != "success" and b == "success" for a, b in pairs)
         same = sum(a == b for a, b in pairs)
+        from singer.report.stats import mcnemar_exact
+
+        test = mcnemar_exact([a == "success" for a, _ in pairs], [b == "success" for _, b in pairs])
         print(f"success: onnx {success}/{n}, torch {both + torch_only}/{n}; both {both}, onnx only {onnx_only}, "
-              f"torch only {torch_only}, neither {n - both - onnx_only - torch_only}; same outcome {same}/{n}")
+              f"torch only {torch_only}, neither {n - both - onnx_only - torch_only}; same outcome {same}/{n}; "
+              f"exact McNemar p = {test.p_value:.3g}")
     return 0
 
 
@@ -762,6 +813,11 @@ def build_parser() -> argparse.ArgumentParser:
                        help="a policy and its segmenter as ONNX + manifest, for singer.deploy (no torch, no store)")
     p.add_argument("items", nargs="+", metavar="TARGET|OVERRIDE")
     p.add_argument("dir", metavar="DIR")
+    p.add_argument("--int8", action="store_true",
+                   help="quantize both graphs to int8 (onnxruntime static quantization; docs/deploy.md has its "
+                        "measured latency, size and outcomes)")
+    p.add_argument("--calibration-frames", type=int, default=256, metavar="N",
+                   help="frames of the run's augment samples that calibrate the int8 ranges (default 256)")
     _run_choice(p)
     p.set_defaults(func=cmd_export_policy)
 

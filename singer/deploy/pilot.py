@@ -144,9 +144,8 @@ class Pilot:
                              f"got {rgb.dtype} {rgb.shape}")
         return rgb
 
-    def heatmaps(self, rgb, queries) -> np.ndarray:
-        """Segmenter maps (B, H, W) float32 in [0, 1] of frames (B, H, W, 3) uint8, one query
-        for all of them or one per frame."""
+    def segmenter_feeds(self, rgb, queries) -> dict:
+        """The segmenter graph's inputs for frames (B, H, W, 3) uint8 and one query or B."""
         rgb = self._check_frames(rgb)
         queries = [queries] * rgb.shape[0] if isinstance(queries, str) else list(queries)
         if len(queries) != rgb.shape[0]:
@@ -154,7 +153,12 @@ class Pilot:
         embeds = np.stack([self.query_embedding(q) for q in queries]) if queries else np.zeros((0, self._embed_dim), np.float32)
         # As training's `_to_tensor_rgb`: NHWC uint8 -> NCHW float32 / 255 (IEEE division: the same bits).
         x = np.ascontiguousarray(rgb.transpose(0, 3, 1, 2)).astype(np.float32) / self._rgb_scale
-        return self._segmenter.run(None, {"rgb": x, "query_embedding": embeds})[0]
+        return {"rgb": x, "query_embedding": embeds}
+
+    def heatmaps(self, rgb, queries) -> np.ndarray:
+        """Segmenter maps (B, H, W) float32 in [0, 1] of frames (B, H, W, 3) uint8, one query
+        for all of them or one per frame."""
+        return self._segmenter.run(None, self.segmenter_feeds(rgb, queries))[0]
 
     def centroid_features(self, heatmaps) -> np.ndarray:
         """(B, H, W) -> (B, 4) float32: bearing, elevation, size, confidence."""
@@ -169,6 +173,12 @@ class Pilot:
         """SV-Net on a batch: images uint8 (B, H, W, 3), states (B, 10), histories (B, 75),
         centroids (B, 3) or None -> raw commands (B, 4) float32 (not clipped) and arrival
         logits (B,) or None."""
+        feeds = self.policy_feeds(images, states, histories, centroids)
+        outputs = dict(zip(self._policy_outputs, self._policy.run(None, feeds)))
+        return outputs["command"], outputs.get("arrival_logit")
+
+    def policy_feeds(self, images, states, histories, centroids=None) -> dict:
+        """The policy graph's inputs for a batch (`forward`'s arguments)."""
         images = self._check_frames(images)
         states = np.asarray(states, dtype=np.float64)
         b = images.shape[0]
@@ -182,8 +192,7 @@ class Pilot:
             if centroids is None:
                 raise PilotError("this policy is centroid-conditioned: forward() needs centroids (B, 3)")
             feeds["centroid"] = np.asarray(centroids, dtype=np.float32).reshape(b, len(self._centroid_inputs))
-        outputs = dict(zip(self._policy_outputs, self._policy.run(None, {k: feeds[k] for k in self._policy_inputs})))
-        return outputs["command"], outputs.get("arrival_logit")
+        return {k: feeds[k] for k in self._policy_inputs}
 
     def clamp(self, command) -> np.ndarray:
         """Clip to the input bounds: thrust in `thrust_bounds`, body rates in +-`rate_bound_rad_s`."""

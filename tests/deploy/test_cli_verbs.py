@@ -129,6 +129,25 @@ def test_fly_pairs_the_pilots_outcomes_with_the_torch_evaluation(tiny, tmp_path)
     assert "same outcome 3/3" in proc.stdout
 
 
+def test_int8_export_calibrates_on_the_runs_frames_and_flies(tiny, tmp_path):
+    project, store, _ = tiny
+    pilot = tmp_path / "int8"
+    proc = singer(project, store, "export-policy", "bc@centroid", str(pilot), "--int8", "--calibration-frames", "32",
+                  *TINY)
+    assert proc.returncode == 0, proc.stderr[-4000:]
+    q = json.loads((pilot / "manifest.json").read_text())["quantization"]
+    augment = _show(project, store, "augment")
+    assert q["calibration"]["augment_key"] == augment["key"] and q["calibration"]["frames"] == 32
+    assert f"32 calibration frames of augment (key {augment['key'][:12]})" in proc.stdout
+    assert Pilot.from_dir(pilot).queries == ["green clock", "leafblower", "boxes"]
+    out = tmp_path / "episodes.parquet"
+    proc = singer(project, store, "fly", "--pilot", str(pilot), "--out", str(out), *TINY)
+    assert proc.returncode == 0, proc.stderr[-4000:]
+    assert "paired with eval_bc@centroid" in proc.stdout and "exact McNemar p = " in proc.stdout
+    assert pq.read_table(out).num_rows == 3
+    assert not [p for p in tmp_path.iterdir() if p.name.startswith(".")]  # no scratch folder left
+
+
 def _episodes(project, store, tmp_path):
     path = tmp_path / "torch_episodes.parquet"
     proc = singer(project, store, "export", "eval_bc@centroid.episodes", str(path), *TINY)
@@ -144,6 +163,8 @@ def test_bad_input_exits_2_with_one_line(tiny, tmp_path):
         (("export-policy", "scene", str(tmp_path / "b")), "scene is not a policy stage's run"),
         (("export-policy", "dagger@centroid", str(tmp_path / "c")), "dagger@centroid was not computed for this config"),
         (("fly", "--pilot", str(tmp_path / "none"), "--out", str(tmp_path / "x.parquet")), "is not a folder"),
+        (("export-policy", "bc@centroid", str(tmp_path / "d"), "--int8", "--calibration-frames", "0"),
+         "--calibration-frames must be at least 1, got 0"),
     ]
     tampered = tmp_path / "tampered"
     shutil.copytree(pilot, tampered)
