@@ -67,10 +67,25 @@ def file_sha256(path: Path) -> str | None:
         return None
 
 
+def _label(record: dict) -> str:
+    return record.get("stage", "?") + (f"@{record['variant']}" if record.get("variant") else "")
+
+
+def member_stage_seconds(member_records: dict[str, list[dict]]) -> dict[str, dict[str, dict]]:
+    """Per member, each stage run it needed: its wall time, when it ran and on which CPU kind (a
+    stage another member or an earlier run computed is the same run, with that run's time)."""
+    return {member: {_label(r): {"wall_s": round(float(r.get("wall_s") or 0.0), 1), "key": str(r.get("key", ""))[:12],
+                                 "ended": r.get("ended"), "cpu": cpu_kind(r.get("cpu"))}
+                     for r in records}
+            for member, records in member_records.items()}
+
+
 def study_provenance(root: Path, dest: Path, *, name: str, desc: str | None, key: str, record: dict,
-                     stage_records: list[dict], command: str, seconds: float) -> dict:
-    """What a published study came from: the aggregate's run `record` and the run records of
-    every stage the members needed (`stage_records`, one per distinct key)."""
+                     stage_records: list[dict], command: str, seconds: float,
+                     member_records: dict[str, list[dict]] | None = None) -> dict:
+    """What a published study came from: the aggregate's run `record`, the run records of
+    every stage the members needed (`stage_records`, one per distinct key) and, per member,
+    which of them it needed (`member_records`: the stage wall times the report tabulates)."""
     cpus = Counter(cpu_kind(r.get("cpu")) for r in stage_records)
     precisions: dict[str, str] = {}
     for r in stage_records:
@@ -98,6 +113,7 @@ def study_provenance(root: Path, dest: Path, *, name: str, desc: str | None, key
         "aggregate_seconds": round(float(record.get("wall_s") or 0.0), 2),
         "invocation_seconds": round(seconds, 1),
         "verdicts": [str(v) for v in ((record.get("summary") or {}).get("verdicts") or [])],
+        "member_stages": member_stage_seconds(member_records or {}),
     }
 
 
@@ -123,7 +139,26 @@ def header_markdown(p: dict) -> str:
         f"| study key | `{p['key'][:16]}` (`singer lineage study@{p['study']}`) |",
         "",
     ]
-    return "\n".join(lines) + "\n"
+    return "\n".join(lines + _member_stage_table(p.get("member_stages") or {})) + "\n"
+
+
+def _member_stage_table(stages: dict[str, dict[str, dict]]) -> list[str]:
+    """Markdown lines: stage wall times (s) per member, a stage per row, in first-needed order;
+    a run shared between members shows in each (it ran once)."""
+    if not stages:
+        return []
+    members = list(stages)
+    order: list[str] = []
+    for runs in stages.values():
+        order += [label for label in runs if label not in order]
+    lines = ["<details><summary>Stage wall times (s) per member: a run that members share ran once</summary>", "",
+             "| stage | " + " | ".join(members) + " |", "|---|" + "---:|" * len(members)]
+    for label in order:
+        cells = [f"{stages[m][label]['wall_s']:.1f}" if label in stages[m] else "" for m in members]
+        lines.append(f"| {label} | " + " | ".join(cells) + " |")
+    totals = [f"{sum(run['wall_s'] for run in stages[m].values()):.1f}" for m in members]
+    lines += [f"| **total** | " + " | ".join(totals) + " |", "", "</details>", ""]
+    return lines
 
 
 def _seconds(value: float) -> str:

@@ -208,6 +208,7 @@ def run_study(project_dir, name: str, overrides: list[str] | None = None, *, ech
     command = command or " ".join(["singer", "study", name, *overrides])
     stages = [dep.rsplit(".", 1)[0] for dep in spec.inputs]
     stage_keys: list[str] = []  # every stage run the members needed, for the provenance
+    member_keys: dict[str, list[str]] = {}  # each member's own stage runs (its wall times in the report)
     member_codes: dict[str, int] = {}
     member_inputs: dict[str, dict[str, dict]] = {}
     store = None
@@ -226,7 +227,8 @@ def run_study(project_dir, name: str, overrides: list[str] | None = None, *, ech
             return StudyResult(spec.name, "failed", None, member_codes, {}, time.perf_counter() - t0,
                                error=f"member '{member}' failed", bad_input=member_codes[member] == 2)
         member_inputs[member] = _member_inputs(project, results, spec, member)
-        stage_keys += [r.key for r in results if r.key and r.status in ("ran", "cached") and r.key not in stage_keys]
+        member_keys[member] = [r.key for r in results if r.key and r.status in ("ran", "cached")]
+        stage_keys += [k for k in member_keys[member] if k not in stage_keys]
 
     # The aggregate's own closure, traced like a stage's run module.
     base = Project(project_dir, overrides)
@@ -247,7 +249,7 @@ def run_study(project_dir, name: str, overrides: list[str] | None = None, *, ech
     if store.record_complete(record):
         store.update_ref(f"study@{spec.name}", key, _now())
         outputs = {n: o["hash"] for n, o in record["outputs"].items()}
-        _publish(project_dir, spec, store, record, stage_keys, explicit, command, time.perf_counter() - t0)
+        _publish(project_dir, spec, store, record, stage_keys, explicit, command, time.perf_counter() - t0, member_keys)
         echo(f"study@{spec.name}  cached  {time.perf_counter() - t0:.2f}s")
         return StudyResult(spec.name, "cached", key, member_codes, outputs, time.perf_counter() - t0)
 
@@ -300,13 +302,13 @@ def run_study(project_dir, name: str, overrides: list[str] | None = None, *, ech
         err(text.rstrip())
         return StudyResult(spec.name, "failed", key, member_codes, {}, wall, error=text, bad_input=error_info["bad_input"])
     store.update_ref(f"study@{spec.name}", key, record["ended"])
-    _publish(project_dir, spec, store, record, stage_keys, explicit, command, time.perf_counter() - t0)
+    _publish(project_dir, spec, store, record, stage_keys, explicit, command, time.perf_counter() - t0, member_keys)
     echo(f"study@{spec.name}  ran  {wall:.2f}s")
     return StudyResult(spec.name, "ran", key, member_codes, {n: o["hash"] for n, o in outputs.items()}, wall)
 
 
 def _publish(project_dir, spec: StudySpec, store, record: dict, stage_keys: list[str], explicit: Path | None,
-             command: str, seconds: float) -> None:
+             command: str, seconds: float, member_keys: dict[str, list[str]] | None = None) -> None:
     """The study's own `publish:` folder and the `--publish` one, each with the provenance
     header; the `--publish` folder's parent gets its index rebuilt."""
     from singer.pipeline.provenance import publish_study, study_provenance, write_index
@@ -318,10 +320,13 @@ def _publish(project_dir, spec: StudySpec, store, record: dict, stage_keys: list
     if not folders:
         return
     records = [r for r in (store.read_record(k) for k in stage_keys) if r]
+    by_key = {r["key"]: r for r in records if r.get("key")}
+    members = {m: [by_key[k] for k in keys if k in by_key] for m, keys in (member_keys or {}).items()}
     files = {n: store.object_path(o["hash"]) for n, o in record["outputs"].items()}
     for dest in folders:
         provenance = study_provenance(root, dest, name=spec.name, desc=spec.desc, key=record["key"], record=record,
-                                      stage_records=records, command=command, seconds=seconds)
+                                      stage_records=records, command=command, seconds=seconds,
+                                      member_records=members)
         publish_study(dest, files, provenance)
     if explicit is not None:
         others = {}

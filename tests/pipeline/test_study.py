@@ -135,8 +135,16 @@ def test_publish_writes_the_report_with_its_provenance_and_the_index(toy, singer
     assert provenance["stage_runs"] >= 4 and list(provenance["cpu"].values()) == [provenance["stage_runs"]]
     assert provenance["verdicts"] == ["2 members aggregated"]
     assert sorted(provenance["files"]) == sorted(["members.json", "report.md", "provenance.json"])
+    # each member's stage runs, with their wall times: a run two members share is listed under both
+    stages = provenance["member_stages"]
+    members = list(load_study(toy, STUDY).members)
+    assert list(stages) == members and all(stages[m] for m in members)
+    shared = set(stages[members[0]]) & set(stages[members[1]])
+    assert sum(len(runs) for runs in stages.values()) - len(shared) <= provenance["stage_runs"]
+    assert all(run["wall_s"] >= 0 and len(run["key"]) == 12 for runs in stages.values() for run in runs.values())
     report = (dest / "report.md").read_text()
     assert report.startswith(GENERATED) and f"| commit | {head[:10]} |" in report and "# toy seeds" in report
+    assert "| stage | " + " | ".join(members) + " |" in report and "| **total** |" in report
     assert f"`singer study {STUDY} --publish docs/results/seeds`" in report
     index = (toy / "docs/results/README.md").read_text()
     assert index.startswith(GENERATED) and "## [seeds](seeds/report.md)" in index
