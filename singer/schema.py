@@ -290,6 +290,7 @@ class Scene:
     yaml: str | None = field()
     seed: int = _ge(0)  # numpy seeds are non-negative
     density: float = _gt(0.0)
+    labels: str | None = None  # scene=ply: per-Gaussian labels (.npy) for a PLY without a `label` property
 
 
 @dataclass

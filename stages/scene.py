@@ -17,7 +17,7 @@ def run(ctx):
         if not cfg.get("yaml"):
             # The metadata must be named in the config, so `files: [scene.yaml]` hashes it.
             raise SceneFormatError("scene.yaml is null: name the scene's metadata YAML (default: beside the PLY)")
-        scene = read_scene(Path(cfg.path), Path(cfg.yaml))
+        scene = read_scene(Path(cfg.path), Path(cfg.yaml), Path(cfg.labels) if cfg.get("labels") else None)
     else:
         raise ValueError(f"scene.kind must be 'room' or 'ply', got {cfg.kind!r}")
     write_scene(scene, ctx.output("ply"), ctx.output("meta"))

@@ -198,11 +198,20 @@ class Project:
         return dict(sorted(out.items()))
 
     def file_params(self, stage: Stage) -> dict[str, dict | None]:
-        """{dotted key: {"path", "hash"}} for the stage's `files:` (None where the value is null)."""
+        """{dotted key: {"path", "hash"}} for the stage's `files:` (None where the value is null).
+        An entry ending in `?` is optional: a config without that key leaves it out entirely,
+        so adding an optional file to a stage does not change the keys of the configs without it."""
         cfg = self.stage_configs[stage.name]
         out: dict[str, dict | None] = {}
-        for dotted in stage.files:
-            value = get_path(cfg, dotted)
+        for entry in stage.files:
+            dotted = entry[:-1] if entry.endswith("?") else entry
+            try:
+                value = get_path(cfg, dotted)
+            except KeyError:
+                if entry.endswith("?"):
+                    continue
+                raise PipelineError(f"stage '{stage.name}' lists {dotted} in `files:`, but the config has no such key "
+                                    f"(end the entry with ? if the file is optional)") from None
             if value is None:
                 out[dotted] = None
                 continue

@@ -158,6 +158,9 @@ class DistanceField:
                    outlier_neighbors: int = 50, outlier_sigma: float = 2.0,
                    pad: float = 0.5) -> "DistanceField":
         opaque = scene.opacities() >= opacity_min
+        limit = getattr(scene, "collision_max_scale_m", None)
+        if limit is not None:  # a capture's far background and floater splats are not walls
+            opaque &= np.exp(np.asarray(scene.log_scales, dtype=np.float64)).max(axis=1) <= float(limit)
         points = np.asarray(scene.means, dtype=np.float64)[opaque]
         if points.shape[0] == 0:
             raise ValueError(f"scene {scene.name!r} has no Gaussian with opacity >= {opacity_min}")

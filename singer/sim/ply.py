@@ -242,7 +242,8 @@ def _read_metadata(path: Path) -> dict:
         raise SceneFormatError(f"{path}: malformed YAML ({exc})") from exc
     if not isinstance(meta, dict):
         raise SceneFormatError(f"{path}: scene metadata must be a mapping, got {type(meta).__name__}")
-    known = {"name", "label_names", "bounds", "start_regions", "targets", "absent_queries", "distractors"}
+    known = {"name", "label_names", "bounds", "start_regions", "targets", "absent_queries", "distractors",
+             *SCAN_KEYS}
     unknown = sorted(set(meta) - known)
     if unknown:
         raise SceneFormatError(f"{path}: unknown keys {unknown}; expected some of {sorted(known)}")
@@ -251,15 +252,67 @@ def _read_metadata(path: Path) -> dict:
     return meta
 
 
-def read_scene(ply_path: str | Path, yaml_path: str | Path | None = None) -> Scene:
-    """Load a scene from a 3DGS PLY and its metadata YAML (default: same stem + .yaml)."""
+SCAN_KEYS = ("transform", "crop", "regions", "background", "collision_max_scale_m")  # singer.sim.scan
+
+
+def _bring_in(ply_path: Path, yaml_path: Path, g: dict, meta: dict, labels_path) -> dict:
+    """The capture's Gaussians in the world frame: the YAML's transform, a label file, the crop
+    and the region labels, in that order (`singer.sim.scan`). Returns `g` with `labels` and, if
+    anything labelled them, `label_names`."""
+    from singer.sim import scan
+
+    try:
+        if meta.get("transform") is not None:
+            g = scan.apply_transform(g, scan.parse_transform(meta["transform"]))
+        if labels_path is not None:
+            names = meta.get("label_names")
+            if not isinstance(names, list) or not names or not all(isinstance(v, str) for v in names):
+                raise scan.ScanError("scene.labels is given: the YAML's label_names must name its values")
+            g = {**g, "labels": scan.label_file(labels_path, g["means"].shape[0], names), "label_names": list(names)}
+        if meta.get("crop") is not None:
+            keep = scan.crop_mask(meta["crop"], np.asarray(g["means"]))
+            g = {k: (v[keep] if isinstance(v, np.ndarray) and v.shape[:1] == keep.shape else v) for k, v in g.items()}
+        if meta.get("regions") is not None:
+            n = g["means"].shape[0]
+            background = str(meta.get("background", "background"))
+            if g.get("labels") is None:
+                if meta.get("label_names") is not None:
+                    raise scan.ScanError("label_names is given but nothing labels the Gaussians with it (no 'label' "
+                                         "property, no scene.labels): the regions name their own labels")
+                labels, names = np.zeros(n, np.int64), [background]
+            else:
+                labels = g["labels"]
+                names = list(g.get("label_names") or meta.get("label_names") or [])
+                if not names:
+                    raise scan.ScanError("the PLY has a 'label' property: label_names must name its values "
+                                         "before regions add to them")
+            labels, names = scan.region_labels(meta["regions"], np.asarray(g["means"]), labels, names)
+            g = {**g, "labels": labels, "label_names": names}
+        limit = meta.get("collision_max_scale_m")
+        if limit is not None and (not isinstance(limit, (int, float)) or isinstance(limit, bool) or not limit > 0):
+            raise scan.ScanError(f"collision_max_scale_m must be a positive number (metres), got {limit!r}")
+    except scan.ScanError as exc:
+        raise SceneFormatError(f"{yaml_path}: {exc}") from exc
+    return g
+
+
+def read_scene(ply_path: str | Path, yaml_path: str | Path | None = None, labels_path: str | Path | None = None) -> Scene:
+    """Load a scene from a 3DGS PLY and its metadata YAML (default: same stem + .yaml);
+    `labels_path`: per-Gaussian labels (.npy) for a PLY without a `label` property. A capture's
+    frame, crop and region labels come from the YAML (`singer.sim.scan`)."""
     ply_path = Path(ply_path)
     yaml_path = Path(yaml_path) if yaml_path is not None else ply_path.with_suffix(".yaml")
     g = _gaussians_from_vertices(ply_path, _read_vertices(ply_path))
     meta = _read_metadata(yaml_path)
+    if labels_path is not None and g["labels"] is not None:
+        raise SceneFormatError(f"scene.labels {labels_path}: {ply_path.name} has its own 'label' property")
+    g = _bring_in(ply_path, yaml_path, g, meta, labels_path)
     n = g["means"].shape[0]
 
-    if g["labels"] is None:
+    if g.get("label_names") is not None:
+        label_names = g["label_names"]
+        labels = g["labels"].astype(np.int32)
+    elif g["labels"] is None:
         if meta.get("label_names") not in (None, [UNLABELED]):
             raise SceneFormatError(f"{yaml_path}: label_names given but {ply_path.name} has no 'label' property")
         label_names = [UNLABELED]
@@ -343,6 +396,8 @@ def read_scene(ply_path: str | Path, yaml_path: str | Path | None = None) -> Sce
         name=str(meta.get("name", ply_path.stem)),
         absent_queries=absent,
         distractors=distractors,
+        collision_max_scale_m=(None if meta.get("collision_max_scale_m") is None
+                               else float(meta["collision_max_scale_m"])),
     )
 
 
@@ -413,6 +468,9 @@ def _metadata(scene: Scene) -> dict:
             "r1": float(t.r1),
             "r2": float(t.r2),
         } for t in scene.targets],
+        # written only when set, so a scene without it keeps its bytes
+        **({"collision_max_scale_m": float(scene.collision_max_scale_m)}
+           if scene.collision_max_scale_m is not None else {}),
     }
 
 

@@ -57,6 +57,9 @@ class Scene:
     absent_queries: list[str] = field(default_factory=list)
     # target query -> labels of objects that resemble it ("green clock" -> ["red clock"]).
     distractors: dict[str, list[str]] = field(default_factory=dict)
+    # Gaussians larger than this (largest standard deviation, m) stay out of the collision field:
+    # a capture's far background and floater splats (None: every size counts).
+    collision_max_scale_m: float | None = None
 
     @property
     def num_gaussians(self) -> int:

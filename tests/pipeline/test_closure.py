@@ -388,3 +388,22 @@ def test_a_project_module_run_from_another_copy_fails_the_stage(mini, singer):
     """)
     proc = singer(mini, "run", "first", check=2)
     assert "from outside the project" in proc.stderr and "singer.sim.frames" in proc.stderr
+
+
+def test_an_optional_file_param_is_left_out_where_the_config_lacks_it(mini):
+    """`files: [key?]`: a config without the key leaves it out of the stage's material (so adding
+    an optional file to a stage keeps the keys of configs without it); one with it hashes it."""
+    before = Project(mini)
+    plain = before.file_params(before.spec.stages["second"])
+    (mini / "pipeline.yaml").write_text(PIPELINE.replace("files: [second.data]", "files: [second.data, second.extra?]"))
+    project = Project(mini)
+    assert project.file_params(project.spec.stages["second"]) == plain
+    extra = mini / "extra.npy"
+    extra.write_bytes(b"\x01")
+    project = Project(mini, [f"+second.extra={extra}"])
+    params = project.file_params(project.spec.stages["second"])
+    assert set(params) == {"second.data", "second.extra"} and len(params["second.extra"]["hash"]) == 64
+    (mini / "pipeline.yaml").write_text(PIPELINE.replace("files: [second.data]", "files: [second.data, second.extra]"))
+    project = Project(mini)
+    with pytest.raises(PipelineError, match=r"lists second.extra in `files:`, but the config has no such key"):
+        project.file_params(project.spec.stages["second"])
