@@ -13,6 +13,7 @@
     singer export-policy TARGET DIR [OVERRIDE ...] [--latest | --key KEY] [--int8]   (ONNX + manifest, docs/deploy.md)
     singer fly --pilot DIR --out PATH [OVERRIDE ...] [--batch-size N]   (the seen starts, flown with the export)
     singer study [NAME] [OVERRIDE ...] [--members A,B] [--publish DIR] [--json]   (conf/study/NAME.yaml, default "default")
+    singer scene check [OVERRIDE ...] [--out DIR]   (is the task possible in this scene? map and views as PNGs)
     singer render ...            (delegates to singer.sim.render_cli.main)
 
 `--project DIR` (default: the current directory) works before or after the verb. An argument
@@ -713,6 +714,67 @@ def cmd_gc(args) -> int:
 
 
 # ---- render ------------------------------------------------------------------------------
+def cmd_scene_check(args) -> int:
+    """The scene stage (cached like any run), then `singer.sim.scene_check` on what it wrote:
+    a top-down map and a sheet of views as PNGs, and exit 2 with the reasons a task is impossible."""
+    import numpy as np
+
+    from singer.pipeline.engine import Project, Runner, exit_code
+
+    targets, overrides = _split(args.items)
+    if targets != ["check"]:
+        raise PipelineError(f"scene takes one verb, check, and overrides: singer scene check [OVERRIDE ...]; "
+                            f"got {' '.join(targets) or 'none'}")
+    project = Project(_project(args), overrides)
+    try:
+        results = Runner(project).run(["scene"])
+        if exit_code(results) != 0:
+            return exit_code(results)
+        record = project.store.read_record(results[-1].key)
+        cfg = project.config
+        path = {o: project.store.object_path(record["outputs"][o]["hash"]) for o in ("ply", "meta", "field")}
+    finally:
+        project.close()
+    from singer.sim import scene_check
+    from singer.sim.camera import Camera
+    from singer.sim.collision import DistanceField, statistical_outlier_mask
+    from singer.sim.ply import read_scene
+    from singer.sim.render import SplatRenderer
+
+    scene, field = read_scene(path["ply"], path["meta"]), DistanceField.load(path["field"])
+    radius = float(cfg["sim"]["collision_radius_m"])
+    camera = Camera.scaled(int(cfg["camera"]["width"]), int(cfg["camera"]["height"]))
+    report = scene_check.check_scene(scene, field, camera, radius)
+    out = Path(args.out) if args.out else Path(_project(args)) / "reports" / "scene-check"
+    out.mkdir(parents=True, exist_ok=True)
+    scene_check.draw_map(scene, field, radius, out / "map.png", report)
+    scene_check.view_sheet(scene, SplatRenderer(scene, Camera.scaled(*scene_check.VIEW_SIZE)), out / "views.png")
+    col = cfg["collision"]
+    opaque = scene.opacities() >= float(col["opacity_min"])
+    large = (np.exp(scene.log_scales.astype(np.float64)).max(axis=1) > scene.collision_max_scale_m
+             if scene.collision_max_scale_m is not None else np.zeros(scene.num_gaussians, bool))
+    kept = opaque & ~large
+    outliers = int((~statistical_outlier_mask(scene.means[kept].astype(np.float64), int(col["outlier_neighbors"]),
+                                              float(col["outlier_sigma"]))).sum()) if kept.any() else 0
+    print(f"scene {scene.name}: {scene.num_gaussians} Gaussians; labels "
+          + ", ".join(f"{k} {v}" for k, v in report.facts["labels"].items()))
+    print(f"collision field from {int(kept.sum()) - outliers} of them: {int((~opaque).sum())} below "
+          f"collision.opacity_min {col['opacity_min']}, {int(large.sum())} larger than collision_max_scale_m "
+          f"{scene.collision_max_scale_m}, {outliers} statistical outliers (collision.outlier_neighbors "
+          f"{col['outlier_neighbors']}, outlier_sigma {col['outlier_sigma']})")
+    for name, region in report.facts["start_regions"].items():
+        seen = ", ".join(f"{q} {n}/{scene_check.GRID ** 3}" for q, n in region["targets_in_view"].items())
+        print(f"start region {name}: {100 * region['blocked']:.0f} % of samples in collision; in view: {seen}")
+    print(f"pictures: {out / 'map.png'}, {out / 'views.png'}")
+    if report.reasons:
+        print("the task is impossible in this scene:", file=sys.stderr)
+        for reason in report.reasons:
+            print(f"- {reason}", file=sys.stderr)
+        return 2
+    print("ok: every start region is free and every target is in view from each")
+    return 0
+
+
 def cmd_render(argv: list[str]) -> int:
     import importlib
 
@@ -839,6 +901,12 @@ def build_parser() -> argparse.ArgumentParser:
                    help="also publish the report with its provenance into DIR (e.g. docs/results/NAME); "
                         "DIR's parent gets the index of the studies published there")
     p.set_defaults(func=cmd_study)
+
+    p = sub.add_parser("scene", parents=[common],
+                       help="scene check [OVERRIDE ...]: is the task possible in this scene? a map and views as PNGs")
+    p.add_argument("items", nargs="+", metavar="check|OVERRIDE")
+    p.add_argument("--out", metavar="DIR", default=None, help="where the PNGs go (default reports/scene-check)")
+    p.set_defaults(func=cmd_scene_check)
 
     sub.add_parser("render", help="render views of a scene (singer.sim.render_cli)", add_help=False)
     return parser
