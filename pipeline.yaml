@@ -19,7 +19,7 @@ groups:  # lists named once: `$name` in a stage's list of that kind stands for t
     clipseg: [perception.clipseg.path]  # CLIPSeg weights folder, when perception=clipseg
 stages:
   scene: {run: stages.scene:run, outs: {ply: scene.ply, meta: scene.yaml, field: collision.npz},
-    params: [scene, collision], files: [scene.path, scene.yaml, scene.labels?]}  # a user's PLY, its metadata and labels, hashed by content
+    params: [scene, collision], files: [scene.path, scene.yaml, "scene.labels?"]}  # a user's PLY, its metadata and labels, hashed by content
   expert: {run: stages.expert:run, params: [expert, sim, camera], deps: [$scene],
     outs: {trajectories: trajectories.parquet, launches: launches.parquet, mcap: expert.mcap}}
   augment: {run: stages.augment:run, params: [augment, expert.mpc, sim, camera], deps: [$scene, expert.trajectories],

@@ -55,7 +55,7 @@ def test_the_scan_passes_the_check_and_runs_every_stage(scan, tmp_path):
 def test_an_impossible_scan_is_named_before_training(scan, tmp_path):
     project, ply = scan
     meta = yaml.safe_load((ply.with_suffix(".yaml")).read_text())
-    meta["start_regions"]["seen"] = [[5.6, 3.6, 0.3], [6.4, 4.4, 0.6]]  # inside the donut's ring body and plate
+    meta["start_regions"]["seen"] = [[3.9, 3.9, 0.75], [4.05, 4.1, 0.85]]  # on the ring's outer face
     broken = tmp_path / "broken.yaml"
     broken.write_text(yaml.safe_dump(meta))
     proc = singer(project, "scene", "check", "scene=ply", f"scene.path={ply}", f"scene.yaml={broken}",
@@ -67,4 +67,4 @@ def test_an_impossible_scan_is_named_before_training(scan, tmp_path):
     proc = singer(project, "scene", "check", "scene=ply", f"scene.path={ply}", f"scene.yaml={broken}",
                   "profile=tiny")
     assert proc.returncode == 2
-    assert "regions[0] ('front of the donut') selects no Gaussians" in proc.stderr
+    assert "regions[0] ('left of the donut') selects no Gaussians" in proc.stderr

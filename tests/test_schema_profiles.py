@@ -60,17 +60,20 @@ def test_foreach_variants_validate():
 
 
 def test_the_schema_covers_every_composed_key():
-    """No schema field goes unused: the schema is the config's shape, not a superset of it."""
-    config = compose_config(ROOT / "conf", ["executor=ray"])
+    """No schema field goes unused: the schema is the config's shape, not a superset of it. A
+    field may come from one config group's option only (scene.labels from scene=ply)."""
+    configs = [compose_config(ROOT / "conf", ["executor=ray"]),
+               compose_config(ROOT / "conf", ["scene=ply", "scene.path=/scan.ply"])]
 
-    def walk(data: dict, cls: type, path: str) -> None:
+    def walk(datas: list[dict], cls: type, path: str) -> None:
         hints = typing.get_type_hints(cls)
         for f in dataclasses.fields(cls):
-            assert f.name in data, f"{path}{f.name} is in the schema but not in conf/"
+            having = [d[f.name] for d in datas if f.name in d]
+            assert having, f"{path}{f.name} is in the schema but not in conf/"
             if dataclasses.is_dataclass(hints[f.name]):
-                walk(data[f.name], hints[f.name], f"{path}{f.name}.")
+                walk(having, hints[f.name], f"{path}{f.name}.")
 
-    walk(config, Config, "")
+    walk(configs, Config, "")
 
 
 STAGE_LINE = re.compile(r"^\S+\s+(ran|cached|failed|skipped)\b", re.M)
