@@ -285,10 +285,12 @@ def test_a_two_seed_study_runs_end_to_end(tiny_run):
     the aggregate has per-seed rows, intervals and one McNemar row per comparison."""
     project, _ = tiny_run
     (project / "conf/study/tiny2.yaml").write_text(
-        "members:\n  seed0: [profile=tiny]\n  seed1: [profile=tiny, seed=1]\n"
+        # seed 1 leaves out the stages no comparison here reads (the verify variant; failures and IQL,
+        # whose comparison may be missing in any tiny seed anyway): the study's test, half the run
+        "members:\n  seed0: [profile=tiny]\n  seed1: [profile=tiny, seed=1, 'engine.skip=[search,failures]']\n"
         "inputs: [evaluate.episodes]\naggregate: singer.report.study:aggregate\npublish: reports/study/${name}\n"
         "params:\n  perception: learned\n  comparisons:\n"
-        "    - [dagger@centroid, bc@centroid, seen]\n    - [iql@full, dagger@centroid, hard_heldout]\n")
+        "    - [dagger@centroid, bc@centroid, seen]\n")
     result = json.loads(singer(project, "study", "tiny2", "--json").stdout)
     assert result["status"] == "ran" and result["members"] == {"seed0": 0, "seed1": 0}
     folder = project / "reports/study/tiny2"
@@ -298,10 +300,7 @@ def test_a_two_seed_study_runs_end_to_end(tiny_run):
     assert dagger["pooled_ci"][0] <= dagger["pooled"] <= dagger["pooled_ci"][1]
     assert dagger["mean_ci"][0] <= dagger["mean"] <= dagger["mean_ci"][1]
     comparisons = json.loads((folder / "comparisons.json").read_text())
-    # One row per comparison whose variants both flew (tiny may find no hard branch in a seed).
-    pairs = [(c["a"], c["b"], c["regime"]) for c in comparisons]
-    assert pairs[0] == ("dagger@centroid", "bc@centroid", "seen")
-    assert pairs[1:] in ([], [("iql@full", "dagger@centroid", "hard_heldout")])
+    assert [(c["a"], c["b"], c["regime"]) for c in comparisons] == [("dagger@centroid", "bc@centroid", "seen")]
     assert all(0.0 <= c["p_value"] <= 1.0 and c["seeds"] == 2 for c in comparisons)
     assert "## Paired comparisons" in (folder / "report.md").read_text()
     again = json.loads(singer(project, "study", "tiny2", "--json").stdout)

@@ -33,7 +33,8 @@ def scan(project_copy, tmp_path_factory):
 @pytest.mark.heavy
 def test_the_scan_passes_the_check_and_runs_every_stage(scan, tmp_path):
     project, ply = scan
-    scene = ("scene=ply", f"scene.path={ply}", "profile=tiny", "executor.workers=1")
+    # every stage of the default pipeline (which leaves the verify variant out, as `make run` does)
+    scene = ("scene=ply", f"scene.path={ply}", "profile=tiny", "executor.workers=1", "engine.skip=[search]")
     check = singer(project, "scene", "check", *scene, "--out", str(tmp_path / "check"))
     assert check.returncode == 0, check.stdout + check.stderr[-3000:]
     assert "ok: every start region is free" in check.stdout
