@@ -75,21 +75,23 @@ class SegmenterGraph(nn.Module):
 
 class PolicyGraph(nn.Module):
     """What a flight computes from SV-Net: the command head on `command_features` (and the
-    arrival logit for a policy that has that output)."""
+    arrival logit for a policy that has that output). `with_features`: the head's input as a
+    second output too (what failure collection logs for IQL; `singer.policy.onnx_loop`)."""
 
-    def __init__(self, model: SVNet) -> None:
+    def __init__(self, model: SVNet, with_features: bool = False) -> None:
         super().__init__()
         self.model = model
         self.centroid = bool(model.config.centroid)
         self.arrival = model.arrival is not None
+        self.with_features = bool(with_features)
 
     def forward(self, image, vision_state, command_state, history, centroid=None):
         features = self.model.command_features(image, vision_state, command_state, history,
                                                centroid if self.centroid else None)
-        command = self.model.command(features)
+        outputs = (self.model.command(features),) + ((features,) if self.with_features else ())
         if self.arrival:
-            return command, self.model.arrival(features).squeeze(-1)
-        return command
+            outputs += (self.model.arrival(features).squeeze(-1),)
+        return outputs if len(outputs) > 1 else outputs[0]
 
 
 @contextlib.contextmanager

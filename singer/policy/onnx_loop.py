@@ -66,24 +66,6 @@ def images_to_array(images: np.ndarray) -> np.ndarray:
     return np.ascontiguousarray(images.transpose(0, 3, 1, 2)).astype(np.float32) / np.float32(255.0)
 
 
-class _LoopPolicyGraph(nn.Module):
-    """SV-Net as a flight calls it: (command, command-head input[, arrival logit])."""
-
-    def __init__(self, model: SVNet) -> None:
-        super().__init__()
-        self.model = model
-        self.centroid = bool(model.config.centroid)
-        self.arrival = model.arrival is not None
-
-    def forward(self, image, vision_state, command_state, history, centroid=None):
-        features = self.model.command_features(image, vision_state, command_state, history,
-                                               centroid if self.centroid else None)
-        command = self.model.command(features)
-        if self.arrival:
-            return command, features, self.model.arrival(features).squeeze(-1)
-        return command, features
-
-
 class OnnxPolicyNet:
     """SV-Net's forward on ONNX Runtime, for `singer.policy.runtime.PolicyBatchRuntime`."""
 
@@ -91,7 +73,7 @@ class OnnxPolicyNet:
     min_forward_rows = MIN_FORWARD_ROWS
 
     def __init__(self, model: SVNet, threads: int = 1) -> None:
-        from singer.policy.export import _policy_inputs
+        from singer.policy.export import PolicyGraph, _policy_inputs
 
         if not isinstance(model, SVNet):
             raise TypeError(f"OnnxPolicyNet expects an SVNet, got {type(model).__name__}")
@@ -102,8 +84,8 @@ class OnnxPolicyNet:
         probes = [_policy_inputs(model, b, generator) for b in (2, 1, 3)]
         self.inputs = ["image", "vision_state", "command_state", "history", "centroid"][:5 if self.config.centroid else 4]
         outputs = ["command", "features", "arrival_logit"][:3 if self.has_arrival else 2]
-        data, self.export_record = _export(_LoopPolicyGraph(model), probes[0], probes[1:], self.inputs, outputs,
-                                           "policy")
+        data, self.export_record = _export(PolicyGraph(model, with_features=True), probes[0], probes[1:],
+                                           self.inputs, outputs, "policy")
         self._session = _session(data, threads)
 
     def forward(self, images: np.ndarray, vision_state: np.ndarray, command_state: np.ndarray, history: np.ndarray,
