@@ -7,6 +7,11 @@ not depend on their values) exported by `singer.policy.export.export_pilot`. Als
 files' sizes, and the peak memory of a process that only loads and flies the pilot.
 Goal: the whole step at least 3x faster than torch eager.
 
+`blocks`: the same three steps measured in blocks of 200 (each side alone, sides alternating
+block by block), beside the interleaved figures: step by step interleaving makes each side
+evict the other's weights from the caches, which a vehicle running only the pilot never does.
+The goal is judged on the interleaved figure.
+
 `onnx_runtime_int8`: the same step with both graphs quantized to int8 (`export-policy --int8`,
 calibrated on 256 of the frames), interleaved with the other two; its speed-ups against torch
 eager and against the fp32 graphs, and its file sizes.
@@ -26,6 +31,7 @@ import numpy as np
 
 REPO = Path(__file__).resolve().parents[1]
 STEPS = 600
+BLOCKS, BLOCK = 3, 200  # the block-wise measurement: 3 rounds of 200 steps per side
 WARMUP = 20
 GOALS = {
     "speedup_median": (">=", 3.0, "exported pilot step against torch eager, 1 thread, batch 1 (x, median)"),
@@ -123,6 +129,24 @@ def main() -> dict:
     for name in sides:
         out[name] = _percentiles(times[name])
     out["speedup_median"] = round(out["torch_eager"]["median_ms"] / out["onnx_runtime"]["median_ms"], 2)
+    # The same steps in blocks, each side alone for BLOCK steps at a time (sides alternating
+    # block by block): interleaved step by step, each side evicts the other's weights from the
+    # caches, which a vehicle running only the pilot never does. Reported beside, not instead.
+    blocks: dict[str, list[float]] = {name: [] for name in sides}
+    with torch.inference_mode():
+        for rep in range(BLOCKS):
+            for name, step in sides.items():
+                for k in range(BLOCK + WARMUP):
+                    frame = frames[(rep * BLOCK + k) % len(frames)]
+                    start = time.perf_counter()
+                    step(frame, 0.05 * (STEPS + WARMUP + rep * (BLOCK + WARMUP) + k + 1) + 1000.0 * (rep + 1))
+                    if k >= WARMUP:
+                        blocks[name].append(time.perf_counter() - start)
+    out["blocks"] = {name: _percentiles(blocks[name]) for name in sides}
+    out["blocks_speedup_median"] = round(out["blocks"]["torch_eager"]["median_ms"]
+                                         / out["blocks"]["onnx_runtime"]["median_ms"], 2)
+    out["blocks_int8_speedup_median"] = round(out["blocks"]["torch_eager"]["median_ms"]
+                                              / out["blocks"]["onnx_runtime_int8"]["median_ms"], 2)
     out["onnx_step_vs_20hz_budget"] = round(out["onnx_runtime"]["p99_ms"] / 50.0, 4)
     out["int8_speedup_median"] = round(out["torch_eager"]["median_ms"] / out["onnx_runtime_int8"]["median_ms"], 2)
     out["int8_vs_fp32_onnx_median"] = round(out["onnx_runtime"]["median_ms"] / out["onnx_runtime_int8"]["median_ms"], 2)
