@@ -717,8 +717,6 @@ def cmd_gc(args) -> int:
 def cmd_scene_check(args) -> int:
     """The scene stage (cached like any run), then `singer.sim.scene_check` on what it wrote:
     a top-down map and a sheet of views as PNGs, and exit 2 with the reasons a task is impossible."""
-    import numpy as np
-
     from singer.pipeline.engine import Project, Runner, exit_code
 
     targets, overrides = _split(args.items)
@@ -737,7 +735,7 @@ def cmd_scene_check(args) -> int:
         project.close()
     from singer.sim import scene_check
     from singer.sim.camera import Camera
-    from singer.sim.collision import DistanceField, statistical_outlier_mask
+    from singer.sim.collision import DistanceField, collision_masks
     from singer.sim.ply import read_scene
     from singer.sim.render import SplatRenderer
 
@@ -750,18 +748,14 @@ def cmd_scene_check(args) -> int:
     scene_check.draw_map(scene, field, radius, out / "map.png", report)
     scene_check.view_sheet(scene, SplatRenderer(scene, Camera.scaled(*scene_check.VIEW_SIZE)), out / "views.png")
     col = cfg["collision"]
-    opaque = scene.opacities() >= float(col["opacity_min"])
-    large = (np.exp(scene.log_scales.astype(np.float64)).max(axis=1) > scene.collision_max_scale_m
-             if scene.collision_max_scale_m is not None else np.zeros(scene.num_gaussians, bool))
-    kept = opaque & ~large
-    outliers = int((~statistical_outlier_mask(scene.means[kept].astype(np.float64), int(col["outlier_neighbors"]),
-                                              float(col["outlier_sigma"]))).sum()) if kept.any() else 0
+    masks = collision_masks(scene, float(col["opacity_min"]), int(col["outlier_neighbors"]),
+                            float(col["outlier_sigma"]))
     print(f"scene {scene.name}: {scene.num_gaussians} Gaussians; labels "
           + ", ".join(f"{k} {v}" for k, v in report.facts["labels"].items()))
-    print(f"collision field from {int(kept.sum()) - outliers} of them: {int((~opaque).sum())} below "
-          f"collision.opacity_min {col['opacity_min']}, {int(large.sum())} larger than collision_max_scale_m "
-          f"{scene.collision_max_scale_m}, {outliers} statistical outliers (collision.outlier_neighbors "
-          f"{col['outlier_neighbors']}, outlier_sigma {col['outlier_sigma']})")
+    print(f"collision field from {int(masks['kept'].sum())} of them: {int((~masks['opaque']).sum())} below "
+          f"collision.opacity_min {col['opacity_min']}, {int((~masks['small']).sum())} larger than "
+          f"collision_max_scale_m {scene.collision_max_scale_m}, {int((~masks['inlier']).sum())} statistical "
+          f"outliers (collision.outlier_neighbors {col['outlier_neighbors']}, outlier_sigma {col['outlier_sigma']})")
     for name, region in report.facts["start_regions"].items():
         seen = ", ".join(f"{q} {n}/{scene_check.GRID ** 3}" for q, n in region["targets_in_view"].items())
         print(f"start region {name}: {100 * region['blocked']:.0f} % of samples in collision; in view: {seen}")

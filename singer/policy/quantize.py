@@ -67,7 +67,7 @@ def _graph_feeds(pilot, calibration: dict) -> tuple[list[dict], list[dict]]:
         sl = slice(start, min(start + CALIBRATION_BATCH, n))
         rgb, queries = calibration["rgb"][sl], calibration["queries"][sl]
         seg_feeds = pilot.segmenter_feeds(rgb, queries)
-        heat = pilot.heatmaps(rgb, queries)
+        heat = pilot._segmenter.run(None, seg_feeds)[0]  # what `heatmaps` computes, on the feeds kept
         feats = pilot.centroid_features(heat)
         centroids = feats[:, pilot._centroid_inputs] if pilot.centroid_conditioned else None
         seg_batches.append(seg_feeds)

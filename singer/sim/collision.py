@@ -79,6 +79,25 @@ def _clearance_kernel():
     return _compiled_kernel
 
 
+def collision_masks(scene, opacity_min: float = 0.3, outlier_neighbors: int = 50,
+                    outlier_sigma: float = 2.0) -> dict[str, np.ndarray]:
+    """Which Gaussians the collision field is built from, rule by rule, (N,) bool each:
+    `opaque` (opacity >= opacity_min), `small` (largest std <= the scene's
+    collision_max_scale_m: a capture's far background and floaters are not walls), `inlier`
+    (not a statistical outlier among the opaque, small ones) and `kept`, all three."""
+    opaque = scene.opacities() >= opacity_min
+    small = np.ones_like(opaque)
+    limit = getattr(scene, "collision_max_scale_m", None)
+    if limit is not None:
+        small = np.exp(np.asarray(scene.log_scales, dtype=np.float64)).max(axis=1) <= float(limit)
+    candidates = opaque & small
+    inlier = np.ones_like(opaque)
+    if candidates.any():
+        inlier[candidates] = statistical_outlier_mask(np.asarray(scene.means, dtype=np.float64)[candidates],
+                                                      outlier_neighbors, outlier_sigma)
+    return {"opaque": opaque, "small": small, "inlier": inlier, "kept": candidates & inlier}
+
+
 def statistical_outlier_mask(points: np.ndarray, neighbors: int = 50, sigma: float = 2.0) -> np.ndarray:
     """Keep-mask of points whose mean distance to their `neighbors` nearest others is within
     `sigma` standard deviations of the cloud-wide mean (Open3D's statistical filter)."""
@@ -157,14 +176,10 @@ class DistanceField:
     def from_scene(cls, scene, voxel: float = 0.05, opacity_min: float = 0.3,
                    outlier_neighbors: int = 50, outlier_sigma: float = 2.0,
                    pad: float = 0.5) -> "DistanceField":
-        opaque = scene.opacities() >= opacity_min
-        limit = getattr(scene, "collision_max_scale_m", None)
-        if limit is not None:  # a capture's far background and floater splats are not walls
-            opaque &= np.exp(np.asarray(scene.log_scales, dtype=np.float64)).max(axis=1) <= float(limit)
-        points = np.asarray(scene.means, dtype=np.float64)[opaque]
-        if points.shape[0] == 0:
+        masks = collision_masks(scene, opacity_min, outlier_neighbors, outlier_sigma)
+        if not masks["opaque"].any():
             raise ValueError(f"scene {scene.name!r} has no Gaussian with opacity >= {opacity_min}")
-        points = points[statistical_outlier_mask(points, outlier_neighbors, outlier_sigma)]
+        points = np.asarray(scene.means, dtype=np.float64)[masks["kept"]]
         return cls.from_points(points, scene.bounds, voxel=voxel, pad=pad)
 
     # ------------------------------------------------------------------ queries
