@@ -345,7 +345,11 @@ def cmd_export_policy(args) -> int:
                                          embeddings=path(seg, "embeddings"), queries=queries, source=source))
     except ExportError as error:
         raise PipelineError(str(error)) from None
-    for name, part in (("segmenter", manifest["perception"]["segmenter"]), ("policy", manifest["policy"])):
+    step = manifest.get("step") or {}
+    if not step.get("file") and step.get("reason"):
+        print(f"step graph: not exported ({step['reason']}); the pilot flies the two graphs")
+    parts = [("segmenter", manifest["perception"]["segmenter"]), ("policy", manifest["policy"])]
+    for name, part in parts + ([("step", step)] if step.get("file") else []):
         fallback = f" (after: {'; '.join(part['exporter_notes'])})" if part["exporter_notes"] else ""
         print(f"{name}  {part['file']}  {part['exporter']} exporter, opset {part['opset']}, "
               f"probe |onnx - torch| <= {part['probe_max_abs_difference']:.2g}{fallback}")

@@ -18,6 +18,7 @@ SEGMENTER_FILE = "segmenter.onnx"
 POLICY_FILE = "policy.onnx"
 EMBEDDINGS_FILE = "text_embeddings.npz"
 COLORMAP_FILE = "colormap.npy"
+STEP_FILE = "step.onnx"  # optional: the whole control step in one graph (the manifest's "step" section)
 OPSET = 18
 
 # Graph inputs and outputs (names as in the ONNX files; "batch" is the dynamic axis).
@@ -25,6 +26,8 @@ SEGMENTER_INPUTS = ("rgb", "query_embedding")
 SEGMENTER_OUTPUTS = ("heatmap",)
 POLICY_INPUTS = ("image", "vision_state", "command_state", "history", "centroid")  # centroid only if conditioned
 POLICY_OUTPUTS = ("command", "arrival_logit")                                       # arrival only if it has one
+STEP_INPUTS = ("rgb", "query_embedding", "vision_state", "command_state", "history")
+STEP_OUTPUTS = ("command", "heatmap", "centroid", "arrival_logit")                  # arrival only if it has one
 
 
 def sha256_file(path: str | Path) -> str:

@@ -5,6 +5,10 @@ takes it: the segmenter's heatmap of the frame for the query, its centroid featu
 turbo image of the quantized heatmap (or the RGB itself, for an RGB policy), the history
 buffer advanced by the command executed since the last step, then SV-Net, and the command
 clipped to the input bounds. numpy and onnxruntime only: nothing here imports torch.
+
+An export's `step.onnx` holds that whole step in one graph (the centroid features in float64,
+as numpy computes them); `step` runs it when the folder has it, and the two graphs with the
+numpy copies of the features and colour map otherwise (an int8 folder, an older export).
 """
 
 from __future__ import annotations
@@ -63,6 +67,13 @@ class Pilot:
         self._policy = _session(self.folder / pol["file"], threads, providers)
         _check_io(self._segmenter, seg, seg["file"])
         _check_io(self._policy, pol, pol["file"])
+        # The fused step graph when the export made one (the same computation in one onnxruntime
+        # call); an older or int8 folder has none and flies the two graphs.
+        self._step_graph = None
+        if self._step_file is not None:
+            self._step_graph = _session(self.folder / self._step_file, threads, providers)
+            _check_io(self._step_graph, manifest["step"], self._step_file)
+            self._step_outputs = [n["name"] for n in manifest["step"]["outputs"]]
         self._history = self.new_history()
         self._reset_t: float | None = None
         self._started = False
@@ -83,7 +94,8 @@ class Pilot:
         self.width, self.height = int(m["camera"]["width"]), int(m["camera"]["height"])
         seg, pol, text = m["perception"]["segmenter"], m["policy"], m["perception"]["text"]
         listed = set(m["files"])
-        for name in (seg["file"], pol["file"], pol["colormap_file"], text["file"]):
+        self._step_file = (m.get("step") or {}).get("file")
+        for name in (seg["file"], pol["file"], pol["colormap_file"], text["file"], *filter(None, [self._step_file])):
             if name not in listed:  # only the listed files are sha256-checked
                 raise PilotError(f"{layout.MANIFEST} names {name!r} but does not list it under 'files'")
         self._rgb_scale = np.float32(seg["input_scale"])
@@ -147,13 +159,15 @@ class Pilot:
     def segmenter_feeds(self, rgb, queries) -> dict:
         """The segmenter graph's inputs for frames (B, H, W, 3) uint8 and one query or B."""
         rgb = self._check_frames(rgb)
-        queries = [queries] * rgb.shape[0] if isinstance(queries, str) else list(queries)
-        if len(queries) != rgb.shape[0]:
-            raise PilotError(f"{len(queries)} queries for {rgb.shape[0]} frames")
-        embeds = np.stack([self.query_embedding(q) for q in queries]) if queries else np.zeros((0, self._embed_dim), np.float32)
         # As training's `_to_tensor_rgb`: NHWC uint8 -> NCHW float32 / 255 (IEEE division: the same bits).
         x = np.ascontiguousarray(rgb.transpose(0, 3, 1, 2)).astype(np.float32) / self._rgb_scale
-        return {"rgb": x, "query_embedding": embeds}
+        return {"rgb": x, "query_embedding": self._query_embeddings(queries, rgb.shape[0])}
+
+    def _query_embeddings(self, queries, batch: int) -> np.ndarray:
+        queries = [queries] * batch if isinstance(queries, str) else list(queries)
+        if len(queries) != batch:
+            raise PilotError(f"{len(queries)} queries for {batch} frames")
+        return np.stack([self.query_embedding(q) for q in queries]) if queries else np.zeros((0, self._embed_dim), np.float32)
 
     def heatmaps(self, rgb, queries) -> np.ndarray:
         """Segmenter maps (B, H, W) float32 in [0, 1] of frames (B, H, W, 3) uint8, one query
@@ -180,19 +194,22 @@ class Pilot:
     def policy_feeds(self, images, states, histories, centroids=None) -> dict:
         """The policy graph's inputs for a batch (`forward`'s arguments)."""
         images = self._check_frames(images)
-        states = np.asarray(states, dtype=np.float64)
         b = images.shape[0]
-        if states.shape != (b, STATE_DIM):
-            raise PilotError(f"states must be ({b}, {STATE_DIM}), got {states.shape}")
         feeds = {"image": np.ascontiguousarray(images.transpose(0, 3, 1, 2)).astype(np.float32) / self._image_scale,
-                 "vision_state": states[:, self._vision_index].astype(np.float32),
-                 "command_state": states[:, self._command_index].astype(np.float32),
-                 "history": np.asarray(histories, dtype=np.float32).reshape(b, -1)}
+                 **self._state_feeds(states, histories, images.shape[0])}
         if self.centroid_conditioned:
             if centroids is None:
                 raise PilotError("this policy is centroid-conditioned: forward() needs centroids (B, 3)")
             feeds["centroid"] = np.asarray(centroids, dtype=np.float32).reshape(b, len(self._centroid_inputs))
         return {k: feeds[k] for k in self._policy_inputs}
+
+    def _state_feeds(self, states, histories, batch: int) -> dict:
+        states = np.asarray(states, dtype=np.float64)
+        if states.shape != (batch, STATE_DIM):
+            raise PilotError(f"states must be ({batch}, {STATE_DIM}), got {states.shape}")
+        return {"vision_state": states[:, self._vision_index].astype(np.float32),
+                "command_state": states[:, self._command_index].astype(np.float32),
+                "history": np.asarray(histories, dtype=np.float32).reshape(batch, -1)}
 
     def clamp(self, command) -> np.ndarray:
         """Clip to the input bounds: thrust in `thrust_bounds`, body rates in +-`rate_bound_rad_s`."""
@@ -228,12 +245,22 @@ class Pilot:
         """One control step of B flights, without state: frames (B, H, W, 3) uint8, state
         estimates (B, 10), queries (one or B), history features (B, 75). Returns "command" (B, 4)
         float64 clipped, "raw" (B, 4) float32, "heatmap" (B, H, W), "centroid" (B, 4) and
-        "arrival" (B,) probabilities or None. `act` is this with B = 1."""
+        "arrival" (B,) probabilities or None. `act` is this with B = 1. With the export's fused
+        step graph it is one onnxruntime call; otherwise the two graphs with numpy between."""
         rgb = self._check_frames(rgb)
-        heat = self.heatmaps(rgb, queries)
-        feats = self.centroid_features(heat)
-        raw, logit = self.forward(self.policy_image(rgb, heat), states, histories,
-                                  feats[:, self._centroid_inputs] if self.centroid_conditioned else None)
+        if self._step_graph is not None:
+            feeds = {"rgb": rgb, "query_embedding": self._query_embeddings(queries, rgb.shape[0]),
+                     **self._state_feeds(states, histories, rgb.shape[0])}
+            outputs = dict(zip(self._step_outputs, self._step_graph.run(None, feeds)))
+            raw, heat, feats, logit = (outputs["command"], outputs["heatmap"], outputs["centroid"],
+                                       outputs.get("arrival_logit"))
+            if not np.all(np.isfinite(heat)):
+                raise PilotError("heatmaps contain non-finite values")
+        else:
+            heat = self.heatmaps(rgb, queries)
+            feats = self.centroid_features(heat)
+            raw, logit = self.forward(self.policy_image(rgb, heat), states, histories,
+                                      feats[:, self._centroid_inputs] if self.centroid_conditioned else None)
         out = raw.astype(np.float64)
         if not np.all(np.isfinite(out)):
             raise FloatingPointError(f"policy produced a non-finite command {out[~np.all(np.isfinite(out), axis=1)][0]}")

@@ -5,6 +5,8 @@
 
     segmenter.onnx       the text-conditioned segmenter: (rgb, query_embedding) -> heatmap
     policy.onnx          SV-Net: (image, vision_state, command_state, history[, centroid]) -> command
+    step.onnx            both, with the centroid features and the turbo image between them: one
+                         control step in one graph (what `Pilot.step` runs; optional)
     text_embeddings.npz  the query (and label) embeddings the flights used, as perception_train wrote them
     colormap.npy         the turbo table (256, 3) uint8 that turns a quantized heatmap into the policy's image
     manifest.json        names, shapes, dtypes, every pre- and post-processing constant, sources, sha256s
@@ -92,6 +94,75 @@ class PolicyGraph(nn.Module):
         if self.arrival:
             outputs += (self.model.arrival(features).squeeze(-1),)
         return outputs if len(outputs) > 1 else outputs[0]
+
+
+class StepGraph(nn.Module):
+    """One control step in one graph, as `singer.deploy.Pilot.step` computes it from the two
+    graphs and numpy: RGB uint8 (B, H, W, 3) / 255 -> the segmenter's heatmap -> its centroid
+    features in float64 (the `percentile`-th percentile by numpy's linear interpolation, as
+    `singer.perception.features`) -> the turbo image of the quantized heatmap -> SV-Net. One
+    onnxruntime call instead of two plus the numpy between them is what takes the pilot's step
+    under a third of torch eager's (bench deploy)."""
+
+    def __init__(self, policy: SVNet, segmenter: nn.Module, colormap: np.ndarray, percentile: float) -> None:
+        super().__init__()
+        self.segmenter, self.policy = SegmenterGraph(segmenter), PolicyGraph(policy)
+        self.width, self.height = policy.config.image_size
+        self.heatmap_image = policy.config.image_kind == "heatmap"
+        n = self.width * self.height
+        # numpy's "linear" percentile: virtual index (n - 1) q between the sorted values at its
+        # floor and the next, lerped as numpy's _lerp does (from the upper end when gamma >= 0.5).
+        virtual = (n - 1) * (float(percentile) / 100.0)
+        below = min(int(np.floor(virtual)), n - 1)
+        self.gamma = float(virtual - below)
+        self.top_k = n - below              # the largest values down to the sorted one at `below`
+        self.has_next = below + 1 < n
+        table = np.asarray(colormap, dtype=np.uint8)
+        # The image the two-graph path feeds: lut[level] as float32 / 255 (the same IEEE division).
+        self.register_buffer("colormap01", torch.from_numpy(table.astype(np.float32) / np.float32(255.0)))
+        self.register_buffer("xs", torch.from_numpy(np.tile(np.arange(self.width) + 0.5, self.height)))
+        self.register_buffer("ys", torch.from_numpy(np.repeat(np.arange(self.height) + 0.5, self.width)))
+
+    def centroid_features(self, heatmap: torch.Tensor) -> torch.Tensor:
+        """(B, H, W) float32 -> (B, 4) float32: bearing, elevation, size, confidence."""
+        flat = heatmap.reshape(heatmap.shape[0], -1).to(torch.float64)
+        top = torch.topk(flat, self.top_k, dim=1).values
+        low = top[:, self.top_k - 1:self.top_k]
+        high = top[:, self.top_k - 2:self.top_k - 1] if self.has_next else low
+        step = high - low
+        threshold = low + step * self.gamma if self.gamma < 0.5 else high - step * (1.0 - self.gamma)
+        peak, floor = flat.max(dim=1).values, flat.min(dim=1).values
+        above = flat > threshold
+        plateau = ~above.any(dim=1, keepdim=True)
+        mask = above | (plateau & (flat >= threshold))  # Where on booleans has no onnxruntime kernel
+        zeros = torch.zeros_like(flat)
+        weights = torch.where(mask, flat, zeros)
+        mass = weights.sum(dim=1)
+        valid = (peak > floor) & (mass > 0.0)
+        safe_mass = torch.where(valid, mass, torch.ones_like(mass))
+        cx, cy = (weights @ self.xs) / safe_mass, (weights @ self.ys) / safe_mass
+        count_in = mask.to(torch.float64).sum(dim=1)
+        mean_in = mass / torch.clamp(count_in, min=1.0)
+        mean_out = torch.where(mask, zeros, flat).sum(dim=1) / torch.clamp(flat.shape[1] - count_in, min=1.0)
+        contrast = torch.clamp((mean_in - mean_out) / torch.where(mean_in > 0.0, mean_in, torch.ones_like(mean_in)),
+                               0.0, 1.0)
+        none = torch.zeros_like(mass)
+        features = (2.0 * cx / self.width - 1.0, 2.0 * cy / self.height - 1.0,
+                    torch.clamp(mass / (self.height * self.width), 0.0, 1.0), torch.clamp(peak, 0.0, 1.0) * contrast)
+        return torch.stack([torch.where(valid, f, none) for f in features], dim=1).to(torch.float32)
+
+    def forward(self, rgb, query_embedding, vision_state, command_state, history):
+        rgb01 = rgb.permute(0, 3, 1, 2).to(torch.float32) / 255.0
+        heatmap = self.segmenter(rgb01, query_embedding)
+        features = self.centroid_features(heatmap)
+        if self.heatmap_image:
+            levels = torch.round(torch.clamp(heatmap, 0.0, 1.0) * 255.0).to(torch.int64)  # half to even, as np.rint
+            image = self.colormap01[levels].permute(0, 3, 1, 2)
+        else:
+            image = rgb01
+        out = self.policy(image, vision_state, command_state, history, features[:, :3])
+        command, arrival = (out[0], out[1]) if isinstance(out, tuple) else (out, None)
+        return (command, heatmap, features) + ((arrival,) if arrival is not None else ())
 
 
 @contextlib.contextmanager
@@ -225,6 +296,29 @@ def _segmenter_inputs(config, width: int, height: int, batch: int, generator: to
     return torch.rand(batch, 3, height, width, generator=generator), query / query.norm(dim=1, keepdim=True)
 
 
+def _step_inputs(policy: SVNet, seg_config, batch: int, generator: torch.Generator) -> tuple:
+    w, h = policy.config.image_size
+    rgb = torch.randint(0, 256, (batch, h, w, 3), generator=generator, dtype=torch.uint8)
+    _, query = _segmenter_inputs(seg_config, w, h, batch, generator)
+    _, vision_state, command_state, history, *_ = _policy_inputs(policy, batch, generator)
+    return rgb, query, vision_state, command_state, history
+
+
+def _export_step(policy: SVNet, segmenter: nn.Module, seg_config, percentile: float, work: Path,
+                 generator: torch.Generator, exporters) -> dict:
+    """The fused step graph (`StepGraph`), or, when no exporter makes one that reproduces
+    torch, the reason: the pilot then flies the two graphs, which are checked on their own."""
+    graph = StepGraph(policy, segmenter, turbo_table(), percentile).eval()
+    probes = [_step_inputs(policy, seg_config, b, generator) for b in (2, *PROBE_BATCHES)]
+    outputs = list(layout.STEP_OUTPUTS[:4 if policy.arrival is not None else 3])
+    try:
+        record = export_graph(graph, probes[0], probes[1:], list(layout.STEP_INPUTS), outputs,
+                              work / layout.STEP_FILE, "step graph", exporters)
+    except ExportError as error:
+        return {"file": None, "reason": str(error)}
+    return {"file": layout.STEP_FILE, **_io_spec(work / layout.STEP_FILE), **record}
+
+
 def turbo_table() -> np.ndarray:
     from singer.perception.colormap import turbo
 
@@ -350,10 +444,12 @@ def export_pilot(out_dir, policy: SVNet, segmenter: nn.Module, embeddings, *, qu
         outputs = list(layout.POLICY_OUTPUTS[:2 if pol_graph.arrival else 1])
         pol_record = export_graph(pol_graph, pol_probes[0], pol_probes[1:], inputs, outputs,
                                   work / layout.POLICY_FILE, "policy", exporters)
+        step_record = _export_step(policy, segmenter, seg_config, PERCENTILE, work, generator, exporters)
         shutil.copyfile(embeddings, work / layout.EMBEDDINGS_FILE)
         np.save(work / layout.COLORMAP_FILE, turbo_table(), allow_pickle=False)
 
-        manifest = _manifest(policy, seg_config, work, seg_record, pol_record, queries, texts, PERCENTILE, source)
+        manifest = _manifest(policy, seg_config, work, seg_record, pol_record, step_record, queries, texts,
+                             PERCENTILE, source)
         (work / layout.MANIFEST).write_text(json.dumps(manifest, indent=1, sort_keys=True, allow_nan=False) + "\n")
         if out_dir.exists():
             out_dir.rmdir()  # empty (checked above): rename needs the name free
@@ -364,8 +460,8 @@ def export_pilot(out_dir, policy: SVNet, segmenter: nn.Module, embeddings, *, qu
     return manifest
 
 
-def _manifest(policy: SVNet, seg_config, work: Path, seg_record: dict, pol_record: dict, queries: list[str],
-              texts: list[str], percentile: float, source: dict | None) -> dict:
+def _manifest(policy: SVNet, seg_config, work: Path, seg_record: dict, pol_record: dict, step_record: dict,
+              queries: list[str], texts: list[str], percentile: float, source: dict | None) -> dict:
     import onnx
     import onnxruntime
 
@@ -405,9 +501,16 @@ def _manifest(policy: SVNet, seg_config, work: Path, seg_record: dict, pol_recor
                    "command_output": "raw (before clipping)",
                    "arrival_output": "logit; the probability is its sigmoid" if policy.arrival is not None else None,
                    "config": cfg.to_dict(), "frozen": list(policy.frozen_parts)},
+        "step": {**step_record,
+                 "what": ("optional: one control step in one graph, (rgb uint8 (B, H, W, 3), query_embedding, "
+                          "vision_state, command_state, history) -> (raw command, heatmap, centroid features (B, 4)"
+                          "[, arrival logit]): the segmenter, the centroid features in float64, the turbo image and "
+                          "SV-Net with the constants of the sections above; the runtime flies it when 'file' is set "
+                          "and the two graphs otherwise (file null: 'reason' says why)")},
         **_static_sections(policy, float(percentile)),
     }
     files = (layout.SEGMENTER_FILE, layout.POLICY_FILE, layout.EMBEDDINGS_FILE, layout.COLORMAP_FILE)
+    files += (layout.STEP_FILE,) if step_record.get("file") else ()
     manifest["files"] = {name: layout.file_entry(work / name) for name in files}
     return manifest
 

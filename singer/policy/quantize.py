@@ -168,6 +168,12 @@ def quantize_pilot(fp32_dir, out_dir, calibration: dict, *, calibration_source: 
         _quantize_graph(fp32_dir / seg_file, work / seg_file, seg_batches, scratch)
         _quantize_graph(fp32_dir / pol_file, work / pol_file, pol_batches, scratch)
         shutil.rmtree(scratch)
+        # The fused step graph stays out: the int8 pilot flies its two quantized graphs.
+        step_file = (manifest.get("step") or {}).get("file")
+        manifest["files"] = {name: entry for name, entry in manifest["files"].items() if name != step_file}
+        if "step" in manifest:
+            manifest["step"] = {"file": None, "what": manifest["step"].get("what"),
+                                "reason": "int8: the pilot flies the two quantized graphs (the step graph is fp32)"}
         for name in manifest["files"]:
             if name not in (seg_file, pol_file):
                 shutil.copyfile(fp32_dir / name, work / name)

@@ -2,6 +2,7 @@
 
 import json
 import shutil
+import warnings
 
 import numpy as np
 import pytest
@@ -183,3 +184,76 @@ def test_a_changed_file_is_refused(random_pilot, tmp_path):
         Pilot.from_dir(folder)
     with pytest.raises(PilotError, match="no manifest.json"):
         Pilot.from_dir(tmp_path)
+
+
+def test_the_fused_step_graph_computes_the_two_graphs_step(random_pilot, frames_along_a_walk):
+    """step.onnx against the two graphs with numpy between them, on the same frames, states,
+    histories and queries: the same heatmaps and features, the command to float32 rounding."""
+    folder, _, _, _ = random_pilot
+    states, rgb = frames_along_a_walk
+    pilot = Pilot.from_dir(folder)
+    assert pilot.manifest["step"]["file"] == "step.onnx" and "step.onnx" in pilot.manifest["files"]
+    assert pilot._step_graph is not None
+    history = np.random.default_rng(2).normal(0, 1, (len(states), 75)).astype(np.float32)
+    queries = [QUERIES[k % len(QUERIES)] for k in range(len(states))]
+    fused = pilot.step(rgb, states, queries, history)
+    heat = pilot.heatmaps(rgb, queries)
+    feats = pilot.centroid_features(heat)
+    raw, _ = pilot.forward(pilot.policy_image(rgb, heat), states, history, feats[:, :3])
+    assert float(np.abs(fused["heatmap"] - heat).max()) < 1e-6
+    assert float(np.abs(fused["centroid"] - feats).max()) < 1e-6
+    assert float(np.abs(fused["raw"] - raw).max()) < 1e-5
+    assert np.ptp(feats[:, 0]) > 0.05  # the centroids move: the comparison is not of constants
+
+
+def _features_graph(tmp_path, width, height, percentile=75.0):
+    """The step graph's centroid features alone, exported and loaded in onnxruntime."""
+    import onnxruntime as ort
+
+    from deploy_helpers import random_models
+    from singer.policy.export import StepGraph, turbo_table
+
+    policy, segmenter = random_models(0)
+    graph = StepGraph(policy, segmenter, turbo_table(), percentile)
+    graph.width, graph.height = width, height
+    n = width * height
+    virtual = (n - 1) * percentile / 100.0
+    below = min(int(np.floor(virtual)), n - 1)
+    graph.gamma, graph.top_k, graph.has_next = virtual - below, n - below, below + 1 < n
+    graph.xs = torch.from_numpy(np.tile(np.arange(width) + 0.5, height))
+    graph.ys = torch.from_numpy(np.repeat(np.arange(height) + 0.5, width))
+
+    class Features(torch.nn.Module):
+        def forward(self, heatmap):
+            return graph.centroid_features(heatmap)
+
+    path = tmp_path / "features.onnx"
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")  # the TorchScript exporter's deprecation notes
+        torch.onnx.export(Features(), (torch.rand(2, height, width),), str(path), dynamo=False, opset_version=18,
+                          input_names=["heatmap"], output_names=["centroid"],
+                          dynamic_axes={"heatmap": {0: "batch"}, "centroid": {0: "batch"}})
+    session = ort.InferenceSession(str(path), providers=["CPUExecutionProvider"])
+    return lambda maps: session.run(None, {"heatmap": maps.astype(np.float32)})[0]
+
+
+def test_the_step_graphs_features_are_numpys_on_degenerate_maps(tmp_path):
+    """The cases the features' rules single out, through onnxruntime against
+    singer.perception.features: a blob, a plateau at the maximum over more than a quarter (the
+    >= rule), a flat map, an all-zero map, a single bright pixel, random maps."""
+    h, w = 36, 64
+    rng = np.random.default_rng(0)
+    blob = np.zeros((h, w)); blob[5:12, 40:50] = 0.9
+    plateau = np.full((h, w), 0.2); plateau[:, : w // 2] = 1.0
+    flat = np.full((h, w), 0.5)
+    single = np.zeros((h, w)); single[30, 3] = 0.7
+    maps = np.stack([blob, plateau, flat, np.zeros((h, w)), single, *rng.uniform(0, 1, (4, h, w)),
+                     *(rng.uniform(0, 1, (3, h, w)) ** 6)]).astype(np.float32)
+    graph = _features_graph(tmp_path, w, h)
+    got, ref = graph(maps), centroid_features_batch(maps)
+    np.testing.assert_allclose(got, ref, rtol=0, atol=1e-6)
+    assert ref[1, 2] > 0.25 and ref[1, 0] < 0  # the plateau's mask (the >= rule): the left half
+    assert (ref[2:4] == 0).all() and ref[0, 2] > 0 and ref[4, 3] > 0  # flat and zero maps: all four 0
+    # Another size: the percentile's rank and interpolation weight are taken from the size.
+    small = rng.uniform(0, 1, (3, 5, 7)).astype(np.float32)
+    np.testing.assert_allclose(_features_graph(tmp_path, 7, 5)(small), centroid_features_batch(small), atol=1e-6)

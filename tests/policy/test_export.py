@@ -66,12 +66,13 @@ def test_manifest_names_what_the_graphs_take_and_training_used(tmp_path):
     folder = tmp_path / "pilot"
     manifest = export_pilot(folder, policy, segmenter, _embeddings(tmp_path / "e.npz"), source={"stage": "x@y"})
     assert manifest == load_manifest(folder)
-    assert sorted(manifest["files"]) == ["colormap.npy", "policy.onnx", "segmenter.onnx", "text_embeddings.npz"]
+    assert sorted(manifest["files"]) == ["colormap.npy", "policy.onnx", "segmenter.onnx", "step.onnx",
+                                         "text_embeddings.npz"]
     for name, entry in manifest["files"].items():
         assert entry["sha256"] == sha256_file(folder / name)
     assert sha256_file(folder / "text_embeddings.npz") == sha256_file(tmp_path / "e.npz")  # shipped byte for byte
-    seg, pol = manifest["perception"]["segmenter"], manifest["policy"]
-    for part in (seg, pol):
+    seg, pol, step = manifest["perception"]["segmenter"], manifest["policy"], manifest["step"]
+    for part in (seg, pol, step):
         assert part["exporter"] == "dynamo" and part["exporter_notes"] == [] and part["probe_max_abs_difference"] < 1e-5
         graph = onnx.load(str(folder / part["file"]))
         assert {o.domain or "ai.onnx": o.version for o in graph.opset_import}["ai.onnx"] >= 18
@@ -79,6 +80,9 @@ def test_manifest_names_what_the_graphs_take_and_training_used(tmp_path):
     assert [i["name"] for i in pol["inputs"]] == ["image", "vision_state", "command_state", "history"]  # no centroid
     assert [o["name"] for o in pol["outputs"]] == ["command", "arrival_logit"]
     assert seg["inputs"][0]["shape"] == ["batch", 3, H, W] and seg["outputs"][0]["shape"] == ["batch", H, W]
+    assert [i["name"] for i in step["inputs"]] == ["rgb", "query_embedding", "vision_state", "command_state", "history"]
+    assert step["inputs"][0] == {"name": "rgb", "shape": ["batch", H, W, 3], "dtype": "uint8"}
+    assert [o["name"] for o in step["outputs"]] == ["command", "heatmap", "centroid", "arrival_logit"]
     assert manifest["centroid"]["percentile"] == PERCENTILE and manifest["centroid"]["policy_inputs"] == []
     assert manifest["history"]["frames"] == HISTORY_FRAMES and manifest["history"]["dim"] == HISTORY_DIM
     assert manifest["history"]["start_fill"]["command"] == HOVER_COMMAND.tolist()
@@ -102,10 +106,19 @@ def test_manifest_names_what_the_graphs_take_and_training_used(tmp_path):
         np.testing.assert_allclose(logit, policy.forward_with_arrival(*args)[1].numpy(), atol=1e-5)
 
     pilot = Pilot.from_dir(folder)
+    assert pilot._step_graph is not None
     state = frames.hover_state([1.0, 1.0, 1.0])
     pilot.reset(state)
     pilot.act(np.zeros((H, W, 3), np.uint8), state, "green clock")
     assert 0.0 < pilot.last_arrival < 1.0
+    # the fused graph's arrival is the two graphs' (an RGB frame with structure, a random history)
+    rgb = np.random.default_rng(3).integers(0, 256, (2, H, W, 3), dtype=np.uint8)
+    states, history = np.stack([state, state]), np.random.default_rng(4).normal(size=(2, 75)).astype(np.float32)
+    fused = pilot.step(rgb, states, "green clock", history)
+    heat = pilot.heatmaps(rgb, "green clock")
+    raw, logit = pilot.forward(pilot.policy_image(rgb, heat), states, history)
+    np.testing.assert_allclose(fused["raw"], raw, atol=1e-5)
+    np.testing.assert_allclose(fused["arrival"], 1.0 / (1.0 + np.exp(-logit.astype(np.float64))), atol=1e-6)
 
 
 def test_a_module_dynamo_cannot_export_falls_back_to_torchscript(tmp_path):
@@ -140,3 +153,35 @@ def test_bad_destinations_and_inputs(tmp_path):
     with pytest.raises(ExportError, match="must be an SVNet"):
         export_pilot(tmp_path / "new", segmenter, segmenter, embeddings)
     assert not (tmp_path / "new").exists()
+
+
+def test_an_rgb_policys_step_graph_feeds_it_the_frame(tmp_path):
+    policy, segmenter = _models(image_kind="rgb", centroid=True)
+    export_pilot(tmp_path / "pilot", policy, segmenter, _embeddings(tmp_path / "e.npz"))
+    pilot = Pilot.from_dir(tmp_path / "pilot")
+    assert pilot.image_kind == "rgb" and pilot._step_graph is not None
+    rgb = np.random.default_rng(5).integers(0, 256, (3, H, W, 3), dtype=np.uint8)
+    states = np.stack([frames.hover_state([1.0, 0.5 * k, 1.0]) for k in range(3)])
+    history = np.random.default_rng(6).normal(size=(3, 75)).astype(np.float32)
+    fused = pilot.step(rgb, states, "green clock", history)
+    heat = pilot.heatmaps(rgb, "green clock")
+    raw, _ = pilot.forward(rgb, states, history, pilot.centroid_features(heat)[:, :3])
+    np.testing.assert_allclose(fused["raw"], raw, atol=1e-5)
+
+
+def test_a_step_graph_no_exporter_makes_leaves_the_two_graphs(tmp_path, monkeypatch):
+    from singer.policy import export
+
+    def untraceable(self, *args):
+        raise RuntimeError("no graph for this")
+
+    monkeypatch.setattr(export.StepGraph, "forward", untraceable)
+    policy, segmenter = _models(centroid=True)
+    manifest = export_pilot(tmp_path / "pilot", policy, segmenter, _embeddings(tmp_path / "e.npz"))
+    assert manifest["step"]["file"] is None and "no graph for this" in manifest["step"]["reason"]
+    assert "step.onnx" not in manifest["files"] and not (tmp_path / "pilot" / "step.onnx").exists()
+    pilot = Pilot.from_dir(tmp_path / "pilot")
+    assert pilot._step_graph is None
+    state = frames.hover_state([1.0, 1.0, 1.0])
+    pilot.reset(state)
+    assert pilot.act(np.zeros((H, W, 3), np.uint8), state, "green clock").shape == (4,)
