@@ -282,15 +282,29 @@ class Executor:
 
 
 @dataclass
-class Scene:
-    """`scene` (group: room | ply): the procedural room or a user's 3DGS PLY."""
+class RoomFamily:
+    """`scene.family` (scene=family): room `index` of the generated family `seed` (singer.sim.family)."""
 
-    kind: Literal["room", "ply"] = field()
+    seed: int = _ge(0)
+    index: int = _ge(0)
+    size_m: list[list[float]] = field()  # [min, max] of the room's x, y and z, m
+    obstacles: list[int] = field()  # [min, max] obstacles besides the table (ladders, shelves, pillars)
+    light: list[float] = field()  # [min, max] of the factor on every colour
+    max_draws: int = _ge(1)  # draws tried before a room index is reported impossible (exit 2)
+
+
+@dataclass
+class Scene:
+    """`scene` (group: room | ply | family): the procedural room, a user's 3DGS PLY, or a room
+    of a generated family."""
+
+    kind: Literal["room", "ply", "family"] = field()
     path: str | None = field()  # the PLY (scene=ply); "???" until set, which the scene stage reports
     yaml: str | None = field()
     seed: int = _ge(0)  # numpy seeds are non-negative
     density: float = _gt(0.0)
     labels: str | None = None  # scene=ply: per-Gaussian labels (.npy) for a PLY without a `label` property
+    family: RoomFamily | None = None  # scene=family only
 
 
 @dataclass
@@ -393,7 +407,7 @@ def _protocol_problems(protocols: list) -> list[str]:
 def _scene_queries(scene: dict) -> list[str] | None:
     """The target queries of the configured scene, or None when they cannot be read up front
     (the scene stage then reports the scene's own problem)."""
-    if scene["kind"] == "room":
+    if scene["kind"] in ("room", "family"):  # a family room has the embedded room's targets
         from singer.sim.room import TARGET_RADII
 
         return list(TARGET_RADII)
