@@ -1,15 +1,10 @@
 import numpy as np
 import pytest
-from scipy import ndimage
-from scipy.spatial import cKDTree
 
+from singer.sim import room_checks
 from singer.sim.collision import DistanceField
 from singer.sim.room import LABEL_NAMES, build_room
 from singer.sim.scene import SH_C0
-
-FLIGHT_ALTITUDES = (1.0, 1.2, 1.3)
-# The camera's vertical half field of view is ~21 deg (frames: cy / fy); keep a margin.
-MAX_ELEVATION_DEG = 20.0
 
 
 @pytest.fixture(scope="module")
@@ -22,10 +17,7 @@ def field(room):
     return DistanceField.from_scene(room)
 
 
-def _goal_points(target, z, n=72):
-    theta = np.arange(n) * 2 * np.pi / n
-    c = target.centroid
-    return np.stack([c[0] + target.r1 * np.cos(theta), c[1] + target.r1 * np.sin(theta), np.full(n, z)], axis=1)
+_goal_points = room_checks.goal_points
 
 
 def test_deterministic_in_seed(room):
@@ -87,24 +79,9 @@ def test_labels_and_targets(room):
 
 
 def test_goal_circles_have_free_space_facing_the_target(room, field):
-    occluders = cKDTree(room.means[room.opacities() > 0.3])
-    labels = room.labels[room.opacities() > 0.3]
     for target in room.targets:
-        usable = 0
-        for z in FLIGHT_ALTITUDES:
-            for goal in _goal_points(target, z):
-                if not field.in_bounds(goal) or field.clearance_at(*goal) < target.r2:
-                    continue
-                # In view from a level hover: the target's elevation fits the vertical FOV.
-                offset = target.centroid - goal
-                if np.degrees(abs(np.arctan2(offset[2], np.hypot(offset[0], offset[1])))) > MAX_ELEVATION_DEG:
-                    continue
-                # Line of sight: no Gaussian of another object near the sight line to the target.
-                sight = goal + np.linspace(0.0, 0.92, 40)[:, None] * (target.centroid - goal)
-                near = occluders.query_ball_point(sight, r=0.05)
-                if all(all(labels[i] == target.label_id for i in hits) for hits in near):
-                    usable += 1
-        assert usable >= 9, f"{target.query}: only {usable} usable goal poses"
+        usable = room_checks.usable_goal_poses(room, field, target)
+        assert usable >= room_checks.MIN_GOAL_POSES, f"{target.query}: only {usable} usable goal poses"
 
 
 def test_field_marks_obstacles_occupied_and_middle_free(room, field):
@@ -119,46 +96,18 @@ def test_field_marks_obstacles_occupied_and_middle_free(room, field):
 
 
 def test_start_regions_are_free(room, field):
-    for name, box in room.start_regions.items():
-        assert box.shape == (2, 3)
-        assert np.all(box[1] > box[0])
-        corners = np.array([[box[i, 0], box[j, 1], box[k, 2]] for i in (0, 1) for j in (0, 1) for k in (0, 1)])
-        samples = np.vstack([corners, box.mean(axis=0)])
-        assert np.all(field.clearance(samples) >= 0.45), name
+    assert room_checks.start_region_failures(room, field) == []
+    for box in room.start_regions.values():
         assert 0.8 <= box[0, 2] and box[1, 2] <= 1.6
 
 
 def test_targets_reachable_in_sight_and_the_leafblower_behind_obstacles(room, field):
-    z = 1.2
-    xs = np.arange(room.bounds[0, 0], room.bounds[1, 0], 0.05)
-    ys = np.arange(room.bounds[0, 1], room.bounds[1, 1], 0.05)
-    gx, gy = np.meshgrid(xs, ys, indexing="ij")
-    grid_points = np.stack([gx.ravel(), gy.ravel(), np.full(gx.size, z)], axis=1)
-    # Corridors at least 1.2 m wide: half a corridor (minus a voxel of conservatism) of clearance.
-    free = (field.clearance(grid_points) >= 0.45).reshape(gx.shape)
-    components, _ = ndimage.label(free)
-
-    def component_of(p):
-        return components[int(round((p[0] - xs[0]) / 0.05)), int(round((p[1] - ys[0]) / 0.05))]
-
+    # Corridors at least 1.2 m wide from both starts to every target's goal circle, and (a
+    # policy that sees only the target's heatmap cannot look for it) every target in sight
+    # from the seen start.
+    assert room_checks.corridor_failures(room, field) == []
+    assert room_checks.sight_failures(room) == []
     starts = {name: box.mean(axis=0) for name, box in room.start_regions.items()}
-    for target in room.targets:
-        goals = [g for g in _goal_points(target, z) if field.in_bounds(g) and field.clearance_at(*g) >= target.r2]
-        goal_components = {component_of(g) for g in goals} - {0}
-        for name, start in starts.items():
-            assert component_of(start) in goal_components, f"{target.query} unreachable from {name}"
-
-    # A policy that sees only the target's heatmap cannot look for it: from the seen start
-    # every target must be in sight (no other Gaussian near the sight line).
-    opaque = room.opacities() > 0.3
-    rng = np.random.default_rng(0)
-    seen = room.start_regions["seen"]
-    eyes = rng.uniform(seen[0], seen[1], size=(60, 3))
-    for target in room.targets:
-        others = cKDTree(room.means[opaque & (room.labels != target.label_id)])
-        visible = [np.all(others.query(eye + np.linspace(0.0, 1.0, 50)[:, None] * (target.centroid - eye))[0] > 0.05)
-                   for eye in eyes]
-        assert np.mean(visible) >= 0.9, f"{target.query} in sight from only {np.mean(visible):.0%} of the seen start"
 
     # Obstacles still stand in the way: no usable leafblower goal is a straight flight with
     # the planner's clearance from either start (the ladder and shelf B flank its corridor).
