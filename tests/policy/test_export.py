@@ -157,7 +157,8 @@ def test_bad_destinations_and_inputs(tmp_path):
 
 def test_an_rgb_policys_step_graph_feeds_it_the_frame(tmp_path):
     policy, segmenter = _models(image_kind="rgb", centroid=True)
-    export_pilot(tmp_path / "pilot", policy, segmenter, _embeddings(tmp_path / "e.npz"))
+    # The TorchScript exporter alone: what is checked is the graph's image, not the exporter (0.3 s a graph, not 5-8)
+    export_pilot(tmp_path / "pilot", policy, segmenter, _embeddings(tmp_path / "e.npz"), exporters=("torchscript",))
     pilot = Pilot.from_dir(tmp_path / "pilot")
     assert pilot.image_kind == "rgb" and pilot._step_graph is not None
     rgb = np.random.default_rng(5).integers(0, 256, (3, H, W, 3), dtype=np.uint8)
@@ -177,7 +178,8 @@ def test_a_step_graph_no_exporter_makes_leaves_the_two_graphs(tmp_path, monkeypa
 
     monkeypatch.setattr(export.StepGraph, "forward", untraceable)
     policy, segmenter = _models(centroid=True)
-    manifest = export_pilot(tmp_path / "pilot", policy, segmenter, _embeddings(tmp_path / "e.npz"))
+    manifest = export_pilot(tmp_path / "pilot", policy, segmenter, _embeddings(tmp_path / "e.npz"),
+                            exporters=("torchscript",))
     assert manifest["step"]["file"] is None and "no graph for this" in manifest["step"]["reason"]
     assert "step.onnx" not in manifest["files"] and not (tmp_path / "pilot" / "step.onnx").exists()
     pilot = Pilot.from_dir(tmp_path / "pilot")
