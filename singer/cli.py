@@ -378,7 +378,7 @@ def _export_int8(dest: Path, calibration: tuple, frames: int, image_size: list, 
     dest.parent.mkdir(parents=True, exist_ok=True)
     scratch = Path(tempfile.mkdtemp(prefix=f".{dest.name}.fp32-", dir=dest.parent))
     try:
-        export_pilot_files(scratch / "fp32", **export_args)
+        export_pilot_files(scratch / "fp32", **export_args, step_graph=False)  # the int8 folder flies two graphs
         width, height = (int(v) for v in image_size)
         try:
             frames_in = calibration_from_samples(samples, width, height, frames)

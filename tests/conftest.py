@@ -71,6 +71,20 @@ def run_statuses():
     return _run_statuses
 
 
+@pytest.fixture(scope="session")
+def tiny_bc(tmp_path_factory):
+    """(project, store): one tiny run up to bc@plain (scene, expert, augment, perception,
+    heatmaps, bc@plain) that tests copy instead of each building its own (its users share an
+    xdist group, so it is built once per test run)."""
+    project = scratch_project(REPO, tmp_path_factory.mktemp("tiny-project"), copy=PROJECT_FILES, link=("singer",))
+    store = tmp_path_factory.mktemp("tiny-bc") / "store"
+    proc = subprocess.run([sys.executable, "-m", "singer", "--project", str(project), "run", "bc@plain",
+                           "profile=tiny", "executor.workers=1"], cwd=project, env={**os.environ, "SINGER_STORE": str(store)},
+                          capture_output=True, text=True, timeout=900)
+    assert proc.returncode == 0, proc.stderr[-4000:]
+    return project, store
+
+
 @pytest.fixture(scope="module")
 def project_copy(tmp_path_factory) -> Path:
     """A copy of this repository's own pipeline (pipeline.yaml, conf/, stages/) with its

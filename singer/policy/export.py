@@ -396,11 +396,12 @@ def _static_sections(policy: SVNet, percentile: float) -> dict:
 
 
 def export_pilot(out_dir, policy: SVNet, segmenter: nn.Module, embeddings, *, queries=None, source: dict | None = None,
-                 exporters=EXPORTERS) -> dict:
+                 exporters=EXPORTERS, step_graph: bool = True) -> dict:
     """Write the pilot folder `out_dir` (which must not exist, or be empty) for `policy` (an
     SVNet) flying on `segmenter`'s heatmaps, with the text embeddings file `embeddings`
     (perception_train's text_embeddings.npz, copied byte for byte). `queries`: the texts the
-    pilot is for (default: every text in the file); `source`: provenance for the manifest.
+    pilot is for (default: every text in the file); `source`: provenance for the manifest;
+    `step_graph` False: no step.onnx (what the int8 quantizer starts from, which drops it).
     Returns the manifest."""
     from singer.perception.features import PERCENTILE
     from singer.perception.text import EMBED_DIM, load_embeddings
@@ -444,7 +445,8 @@ def export_pilot(out_dir, policy: SVNet, segmenter: nn.Module, embeddings, *, qu
         outputs = list(layout.POLICY_OUTPUTS[:2 if pol_graph.arrival else 1])
         pol_record = export_graph(pol_graph, pol_probes[0], pol_probes[1:], inputs, outputs,
                                   work / layout.POLICY_FILE, "policy", exporters)
-        step_record = _export_step(policy, segmenter, seg_config, PERCENTILE, work, generator, exporters)
+        step_record = (_export_step(policy, segmenter, seg_config, PERCENTILE, work, generator, exporters) if step_graph
+                       else {"file": None, "reason": "not asked for (export_pilot(step_graph=False))"})
         shutil.copyfile(embeddings, work / layout.EMBEDDINGS_FILE)
         np.save(work / layout.COLORMAP_FILE, turbo_table(), allow_pickle=False)
 
@@ -516,7 +518,7 @@ def _manifest(policy: SVNet, seg_config, work: Path, seg_record: dict, pol_recor
 
 
 def export_pilot_files(out_dir, *, policy_weights, policy_config, segmenter_weights, segmenter_config, embeddings,
-                       queries=None, source: dict | None = None, exporters=EXPORTERS) -> dict:
+                       queries=None, source: dict | None = None, exporters=EXPORTERS, step_graph: bool = True) -> dict:
     """`export_pilot` from the files a flight loads (`singer.learn.world.load_policy_model`
     and `load_heatmap_backend`); the manifest's source gets each input file's sha256."""
     from singer.perception.segmenter import load_segmenter
@@ -537,4 +539,5 @@ def export_pilot_files(out_dir, *, policy_weights, policy_config, segmenter_weig
     source = dict(source or {})
     source.setdefault("policy_meta", meta)
     source["files"] = {name: {"file": Path(path).name, **layout.file_entry(path)} for name, path in inputs.items()}
-    return export_pilot(out_dir, model, segmenter, embeddings, queries=queries, source=source, exporters=exporters)
+    return export_pilot(out_dir, model, segmenter, embeddings, queries=queries, source=source, exporters=exporters,
+                        step_graph=step_graph)

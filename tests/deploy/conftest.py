@@ -34,5 +34,9 @@ def random_pilot(tmp_path_factory):
     policy, segmenter = random_models(0)
     embeddings = write_embeddings(root / "text_embeddings.npz")
     folder = root / "pilot"
-    export_pilot(folder, policy, segmenter, embeddings, queries=list(QUERIES), source={"stage": "test@random"})
+    # The TorchScript exporter (0.3 s a graph; dynamo takes 5-8): these tests check the runtime
+    # against torch; the default exporter's graphs are checked on trained weights in
+    # test_cli_verbs.py and in tests/policy/test_export.py.
+    export_pilot(folder, policy, segmenter, embeddings, queries=list(QUERIES), source={"stage": "test@random"},
+                 exporters=("torchscript",))
     return folder, policy, segmenter, embeddings

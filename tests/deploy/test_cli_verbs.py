@@ -3,7 +3,6 @@ from the store, against the torch code a flight runs."""
 
 import json
 import shutil
-from pathlib import Path
 
 import numpy as np
 import pyarrow.parquet as pq
@@ -12,18 +11,17 @@ import pytest
 from deploy_helpers import singer
 from singer.deploy import Pilot
 from singer.learn.evaluation import EPISODE_COLUMNS
-from singer.pipeline.scratch import scratch_project
 
 TINY = ("profile=tiny", "executor.workers=1")
 
 
 @pytest.fixture(scope="module")
-def tiny(tmp_path_factory):
-    """(project, store, pilot folder): a tiny run up to bc@centroid's evaluation, and its export."""
-    repo = Path(__file__).resolve().parents[2]
-    project = scratch_project(repo, tmp_path_factory.mktemp("project"), copy=("pipeline.yaml", "conf", "stages"),
-                              link=("singer",))
+def tiny(tiny_bc, tmp_path_factory):
+    """(project, store, pilot folder): a tiny run up to bc@centroid's evaluation (a copy of the
+    shared tiny run's store, which has everything up to the policies), and its export."""
+    project, shared = tiny_bc
     store = tmp_path_factory.mktemp("store") / "store"
+    shutil.copytree(shared, store, symlinks=True)
     run = singer(project, store, "run", "eval_bc@centroid", *TINY)
     assert run.returncode == 0, run.stderr[-4000:]
     pilot = tmp_path_factory.mktemp("export") / "pilot"
