@@ -347,7 +347,7 @@ def cmd_export_policy(args) -> int:
         raise PipelineError(str(error)) from None
     step = manifest.get("step") or {}
     if not step.get("file") and step.get("reason"):
-        print(f"step graph: not exported ({step['reason']}); the pilot flies the two graphs")
+        print(f"no step graph: {step['reason']}")
     parts = [("segmenter", manifest["perception"]["segmenter"]), ("policy", manifest["policy"])]
     for name, part in parts + ([("step", step)] if step.get("file") else []):
         fallback = f" (after: {'; '.join(part['exporter_notes'])})" if part["exporter_notes"] else ""

@@ -63,7 +63,8 @@ def test_the_schema_covers_every_composed_key():
     """No schema field goes unused: the schema is the config's shape, not a superset of it. A
     field may come from one config group's option only (scene.labels from scene=ply)."""
     configs = [compose_config(ROOT / "conf", ["executor=ray"]),
-               compose_config(ROOT / "conf", ["scene=ply", "scene.path=/scan.ply"])]
+               compose_config(ROOT / "conf", ["scene=ply", "scene.path=/scan.ply"]),
+               compose_config(ROOT / "conf", ["scene=family"])]
 
     def walk(datas: list[dict], cls: type, path: str) -> None:
         hints = typing.get_type_hints(cls)

@@ -12,7 +12,7 @@ NHWC -> float32 NCHW / 255), so the two engines differ only by the rounding of t
 The loop exports with the TorchScript exporter first: about 0.3 s a graph here, against 5-8 s
 for the dynamo exporter (the one `singer export-policy` uses for a vehicle), and a DAgger
 round exports anew in every worker. Either graph is checked against torch on probe batches
-before it is used (`singer.policy.export.export_graph`).
+before it is used (`singer.policy.graphs.export_graph`).
 
 ONNX Runtime's CPU kernels compute each row of a batch the same whatever the batch size
 (checked bit for bit at sizes 1 to 64: `tests/policy/test_onnx_loop.py`), so the loop runs
@@ -49,7 +49,7 @@ def _session(data: bytes, threads: int):
 def _export(module: nn.Module, example: tuple, probes: list[tuple], inputs: list[str], outputs: list[str],
             what: str) -> tuple[bytes, dict]:
     """The graph's bytes and its export record, by the first loop exporter that reproduces torch."""
-    from singer.policy.export import export_graph
+    from singer.policy.graphs import export_graph
 
     with tempfile.TemporaryDirectory(prefix="singer-onnx-loop-") as tmp:
         path = Path(tmp) / f"{what}.onnx"
@@ -73,7 +73,7 @@ class OnnxPolicyNet:
     min_forward_rows = MIN_FORWARD_ROWS
 
     def __init__(self, model: SVNet, threads: int = 1) -> None:
-        from singer.policy.export import PolicyGraph, _policy_inputs
+        from singer.policy.graphs import PolicyGraph, _policy_inputs
 
         if not isinstance(model, SVNet):
             raise TypeError(f"OnnxPolicyNet expects an SVNet, got {type(model).__name__}")
@@ -107,7 +107,7 @@ class OnnxSegmenter:
     `__call__(rgb uint8 (B, H, W, 3), query embeddings (B, D)) -> heatmaps (B, H, W) float32`."""
 
     def __init__(self, model: nn.Module, width: int, height: int, threads: int = 1) -> None:
-        from singer.policy.export import SegmenterGraph, _segmenter_inputs
+        from singer.policy.graphs import SegmenterGraph, _segmenter_inputs
 
         model = model.eval()
         self.config = model.config

@@ -173,7 +173,7 @@ def quantize_pilot(fp32_dir, out_dir, calibration: dict, *, calibration_source: 
         manifest["files"] = {name: entry for name, entry in manifest["files"].items() if name != step_file}
         if "step" in manifest:
             manifest["step"] = {"file": None, "what": manifest["step"].get("what"),
-                                "reason": "int8: the pilot flies the two quantized graphs (the step graph is fp32)"}
+                                "reason": "an int8 pilot flies its two quantized graphs, with numpy between them"}
         for name in manifest["files"]:
             if name not in (seg_file, pol_file):
                 shutil.copyfile(fp32_dir / name, work / name)

@@ -67,3 +67,21 @@ def test_a_comment_edit_outside_every_closure_makes_nothing_stale(copy):
         path.write_text(path.read_text() + "\n# a comment\n")
     after = _materials(copy)
     assert all(before[name]["code"] == after[name]["code"] for name in before)
+
+
+def test_the_stages_that_fly_do_not_depend_on_the_vehicle_runtime():
+    """rollout.runtime=onnx exports graphs in the flight workers (singer.policy.graphs), but the
+    pilot's export and the torch-free runtime are for vehicles: editing them must leave every
+    training and evaluation stage's cache valid."""
+    project = Project(REPO, ["profile=tiny"])
+    try:
+        closures = {name: project.closure(stage).files for name, stage in project.spec.stages.items()}
+    finally:
+        project.close()
+    flying = {name: files for name, files in closures.items() if "singer/policy/onnx_loop.py" in files}
+    assert {"dagger@centroid", "failures", "eval_dagger@centroid"} <= set(flying)
+    for name, files in flying.items():
+        vehicle = [f for f in files if f.startswith("singer/deploy/") or f in ("singer/policy/export.py",
+                                                                             "singer/policy/quantize.py")]
+        assert vehicle == [], f"{name}'s key covers {vehicle}"
+        assert "singer/policy/graphs.py" in files

@@ -132,7 +132,9 @@ def stop_server(process: subprocess.Popen) -> None:
     if process.poll() is None:
         os.killpg(process.pid, signal.SIGTERM)
         try:
-            process.wait(timeout=15)
+            # `weed server` does not exit on SIGTERM (nor SIGINT) within 20 s here: a longer wait
+            # only delays the SIGKILL that ends it anyway (each S3 PUT is on disk when answered).
+            process.wait(timeout=3)
         except subprocess.TimeoutExpired:
             os.killpg(process.pid, signal.SIGKILL)
             process.wait()
