@@ -6,8 +6,9 @@
 
 Reads `docs/results/selection/` (`singer study selection --publish docs/results/selection`: each
 of the reference code's choices against singer's, paired on the same starts, under both
-protocols) and `docs/results/default/` (the IQL comparisons on the selection starts and on
-held-out starts of the same branches).
+protocols), `docs/results/default/` (the IQL comparisons on the selection starts and on
+held-out starts of the same branches) and `docs/results/scale/` (`singer study scale`: the
+success of the Table-1 policies at 12, 36 and 110 branches per object under both protocols).
 """
 
 from __future__ import annotations
@@ -19,6 +20,7 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parents[2]
 DOC = Path(__file__).resolve().with_name("protocols.md")
 SELECTION, DEFAULT = ROOT / "docs" / "results" / "selection", ROOT / "docs" / "results" / "default"
+SCALE = ROOT / "docs" / "results" / "scale"  # `singer study scale` judged under both protocols
 BEGIN, END = "<!-- tables:begin -->", "<!-- tables:end -->"
 ARMS = {"rollback_on_test": "DAgger's rollback on the evaluation's own first seen starts",
         "exact_starts": "seen flights from each branch's exact first state",
@@ -79,12 +81,52 @@ def iql_table(study: Path = DEFAULT) -> list[str]:
     return lines
 
 
+def scale_table(study: Path = SCALE) -> list[str]:
+    """At the scale study's largest point (the paper's 110 branches per object): each Table-1
+    policy's seen success under each protocol beside the paper's, the gap with the pooled Wilson
+    interval shifted by the paper's value, and which protocol lies closer."""
+    sys.path.insert(0, str(ROOT))
+    from singer.report.tables import PAPER_TABLE1
+
+    rows = [r for r in json.loads((study / "curve.json").read_text()) if r["regime"] == "seen" and r.get("protocol")]
+    if not rows:
+        return ["The published scale study was not judged under the protocols (no `protocol` in its curve)."]
+    top = max(r["x"] for r in rows)
+    lines = [f"Source: {_source(study)}; its largest point, {top:g} branches per object. Gap: singer's pooled seen "
+             "success minus the paper's, with the pooled Wilson 95 % interval moved by the same value.", "",
+             "| policy | protocol | flights | success % [95 % CI] | paper % | gap (pts) [95 % CI] |",
+             "|---|---|---|---|---|---|"]
+    closer = []
+    for policy in sorted({r["policy"] for r in rows if r["x"] == top and r["policy"] in PAPER_TABLE1}):
+        paper = PAPER_TABLE1[policy]["success"].value
+        gaps, inside = {}, {}
+        for r in sorted((r for r in rows if r["x"] == top and r["policy"] == policy), key=lambda r: r["protocol"]):
+            low, high = r["success_ci"]
+            gaps[r["protocol"]] = r["success"] - paper
+            inside[r["protocol"]] = low <= paper <= high
+            lines.append(f"| {policy} | {r['protocol']} | {r['flights']} | {100 * r['success']:.1f} "
+                         f"[{100 * low:.1f}, {100 * high:.1f}] | {100 * paper:.1f} | {100 * (r['success'] - paper):+.1f} "
+                         f"[{100 * (low - paper):+.1f}, {100 * (high - paper):+.1f}] |")
+        if len(gaps) >= 2:
+            best = min(gaps, key=lambda k: abs(gaps[k]))
+            other = max(gaps, key=lambda k: abs(gaps[k]))
+            closer.append(f"- {policy}: `{best}` lies closer to the paper's {100 * paper:.1f} %, by "
+                          f"{100 * (abs(gaps[other]) - abs(gaps[best])):.1f} points of gap "
+                          f"({100 * gaps[best]:+.1f} against {100 * gaps[other]:+.1f} under `{other}`); the paper's "
+                          f"value is {'inside' if inside[best] else 'outside'} its 95 % interval.")
+    return lines + ([""] + closer if closer else [])
+
+
 def block() -> str:
     parts = ["### What each choice of the reference code is worth", ""]
     parts += switches_table() if (SELECTION / "comparisons.json").is_file() else [
         "Not published yet: `singer study selection --publish docs/results/selection`."]
     if (SELECTION / "comparisons.json").is_file():
         parts += ["", "### The paper's comparisons within each arm", ""] + within_arms_table()
+    parts += ["", "### Which protocol lies closer to Table 1 at the paper's data scale", ""]
+    parts += scale_table() if (SCALE / "curve.json").is_file() else [
+        "Not published yet: `singer study scale --publish docs/results/scale` (conf/study/scale.yaml judges every "
+        "member under both protocols)."]
     parts += ["", "### IQL on its own training starts against held-out starts of the same branches", ""]
     parts += iql_table() if (DEFAULT / "comparisons.json").is_file() else ["The default study is not published."]
     return "\n".join(parts)
