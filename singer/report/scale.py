@@ -18,6 +18,7 @@ Outputs: report.md, curve.json, comparisons.json, scale_curve.png.
 from __future__ import annotations
 
 import json
+from dataclasses import dataclass
 
 import numpy as np
 
@@ -74,13 +75,17 @@ def _pct(x: float) -> str:
     return f"{100.0 * x:.1f}"
 
 
-_ARM_NAMES: list[str] = []  # set per aggregate call: a switches study names its points by arm
+@dataclass(frozen=True)
+class PointNames:
+    """How a point is named: a switches study (`params.arms`) names its points by arm, a scale
+    study by the value of `params.x`."""
 
+    arms: tuple[str, ...] = ()
 
-def _x_text(x: float) -> str:
-    if _ARM_NAMES:
-        return _ARM_NAMES[int(x)]
-    return str(int(x)) if float(x).is_integer() else f"{x:g}"
+    def __call__(self, x: float) -> str:
+        if self.arms:
+            return self.arms[int(x)]
+        return str(int(x)) if float(x).is_integer() else f"{x:g}"
 
 
 def curve_rows(success: dict, collision: dict, points: dict, *, resamples: int, seed: int) -> list[dict]:
@@ -105,18 +110,18 @@ def curve_rows(success: dict, collision: dict, points: dict, *, resamples: int, 
     return rows
 
 
-def _verdict_row(verdict, **fields) -> dict:
+def _verdict_row(verdict, names: PointNames, **fields) -> dict:
     t = verdict.test
-    if _ARM_NAMES:  # a switches study: name the points by arm (verdict_line reads these)
-        fields["x_text"] = _x_text(fields["x"])
+    if names.arms:  # a switches study: name the points by arm (verdict_line reads these)
+        fields["x_text"] = names(fields["x"])
         if "x_base" in fields:
-            fields["x_base_text"] = _x_text(fields["x_base"])
+            fields["x_base_text"] = names(fields["x_base"])
     return {**fields, "pairs": t.pairs, "a_only": t.a_only, "b_only": t.b_only, "p_value": t.p_value,
             "difference": t.difference, "seeds_ahead": verdict.seeds_ahead, "seeds_behind": verdict.seeds_behind,
             "seeds": verdict.seeds, "significant": verdict.significant, "sentence": verdict.sentence()}
 
 
-def point_comparisons(success: dict, points: dict, comparisons) -> list[dict]:
+def point_comparisons(success: dict, points: dict, comparisons, names: PointNames = PointNames()) -> list[dict]:
     """[A, B, regime] at every point: exact McNemar over that point's strata."""
     out = []
     for a, b, regime in comparisons:
@@ -127,11 +132,11 @@ def point_comparisons(success: dict, points: dict, comparisons) -> list[dict]:
             oa, ob = {k: v for k, v in oa.items() if v}, {k: v for k, v in ob.items() if v}
             if not oa or not ob:
                 continue
-            out.append(_verdict_row(compare(a, b, oa, ob), a=a, b=b, regime=regime, x=x, kind="variants"))
+            out.append(_verdict_row(compare(a, b, oa, ob), names, a=a, b=b, regime=regime, x=x, kind="variants"))
     return out
 
 
-def trend_comparisons(success: dict, points: dict, trends) -> list[dict]:
+def trend_comparisons(success: dict, points: dict, trends, names: PointNames = PointNames()) -> list[dict]:
     """[policy, regime]: each point against the smallest, paired by start within a stratum."""
     xs = sorted({x for x, _ in points.values()})
     out = []
@@ -142,9 +147,9 @@ def trend_comparisons(success: dict, points: dict, trends) -> list[dict]:
             common = {k for k in set(base) & set(here) if base[k] and here[k]}
             if not common:
                 continue
-            verdict = compare(f"{policy} at {_x_text(x)}", f"{policy} at {_x_text(xs[0])}",
+            verdict = compare(f"{policy} at {names(x)}", f"{policy} at {names(xs[0])}",
                               {k: here[k] for k in common}, {k: base[k] for k in common})
-            out.append(_verdict_row(verdict, a=policy, b=policy, regime=regime, x=x, x_base=xs[0], kind="trend"))
+            out.append(_verdict_row(verdict, names, a=policy, b=policy, regime=regime, x=x, x_base=xs[0], kind="trend"))
     return out
 
 
@@ -164,44 +169,41 @@ def aggregate(ctx) -> None:
     stratum_key = str(params.get("stratum", "seed"))
     overrides = {m: ctx.overrides[m] for m in ctx.members}
     arms = params.get("arms")
-    _ARM_NAMES[:] = list(arms) if arms else []
-    try:
-        if arms:
-            x_key = "arm"
-            points = member_arms(overrides, dict(arms), stratum_key)
-        else:
-            x_key = str(params.get("x", "expert.nbranches"))
-            points = member_points(overrides, x_key, stratum_key)
-        protocols = [str(p) for p in params.get("protocols") or []] or [None]
-        judged = []
-        for protocol in protocols:
-            suffix = "" if protocol is None else f"@{protocol}"
-            success = {m: _outcomes(ctx, m, perception, "success" + suffix) for m in ctx.members}
-            collision = {m: _outcomes(ctx, m, perception, "collision" + suffix) for m in ctx.members}
-            tag = {} if protocol is None else {"protocol": protocol}
-            rows = [{**r, **tag} for r in curve_rows(success, collision, points,
-                                                      resamples=int(params.get("bootstrap_resamples", 2000)),
-                                                      seed=int(params.get("bootstrap_seed", 0)))]
-            tests = point_comparisons(success, points, params.get("comparisons", []))
-            tests += trend_comparisons(success, points, params.get("trend", []))
-            judged.append({"protocol": protocol, "rows": rows, "tests": [{**t, **tag} for t in tests],
-                           "figure": "scale_curve.png" if not judged else f"scale_curve_{protocol}.png"})
-        rows = [r for j in judged for r in j["rows"]]
-        tests = [t for j in judged for t in j["tests"]]
-        ctx.output("curve.json").write_text(json.dumps(rows, indent=1, sort_keys=True))
-        ctx.output("comparisons.json").write_text(json.dumps(tests, indent=1, sort_keys=True))
-        for j in judged:
-            _figure(ctx.output(j["figure"]), j["rows"], str(params.get("x_label", x_key)),
-                    regime=str(params.get("regime", "seen")), categorical=bool(arms))
-        ctx.output("report.md").write_text(_markdown(ctx, judged, points, x_key, perception, stratum_key))
-        multiple = len(judged) > 1
-        ctx.summary.update(members=len(ctx.members), points=[_x_text(x) if arms else x for x in sorted({x for x, _ in points.values()})],
-                           rows=len(rows), significant=sum(t["significant"] for t in tests),
-                           verdicts=[(f"[{t['protocol']}] " if multiple else "") + verdict_line(t) for t in tests])
-        if protocols != [None]:
-            ctx.summary["protocols"] = protocols
-    finally:
-        _ARM_NAMES.clear()
+    names = PointNames(tuple(arms) if arms else ())
+    if arms:
+        x_key = "arm"
+        points = member_arms(overrides, dict(arms), stratum_key)
+    else:
+        x_key = str(params.get("x", "expert.nbranches"))
+        points = member_points(overrides, x_key, stratum_key)
+    protocols = [str(p) for p in params.get("protocols") or []] or [None]
+    judged = []
+    for protocol in protocols:
+        suffix = "" if protocol is None else f"@{protocol}"
+        success = {m: _outcomes(ctx, m, perception, "success" + suffix) for m in ctx.members}
+        collision = {m: _outcomes(ctx, m, perception, "collision" + suffix) for m in ctx.members}
+        tag = {} if protocol is None else {"protocol": protocol}
+        rows = [{**r, **tag} for r in curve_rows(success, collision, points,
+                                                  resamples=int(params.get("bootstrap_resamples", 2000)),
+                                                  seed=int(params.get("bootstrap_seed", 0)))]
+        tests = point_comparisons(success, points, params.get("comparisons", []), names)
+        tests += trend_comparisons(success, points, params.get("trend", []), names)
+        judged.append({"protocol": protocol, "rows": rows, "tests": [{**t, **tag} for t in tests],
+                       "figure": "scale_curve.png" if not judged else f"scale_curve_{protocol}.png"})
+    rows = [r for j in judged for r in j["rows"]]
+    tests = [t for j in judged for t in j["tests"]]
+    ctx.output("curve.json").write_text(json.dumps(rows, indent=1, sort_keys=True))
+    ctx.output("comparisons.json").write_text(json.dumps(tests, indent=1, sort_keys=True))
+    for j in judged:
+        _figure(ctx.output(j["figure"]), j["rows"], str(params.get("x_label", x_key)),
+                regime=str(params.get("regime", "seen")), names=names)
+    ctx.output("report.md").write_text(_markdown(ctx, judged, points, x_key, perception, names, stratum_key))
+    multiple = len(judged) > 1
+    ctx.summary.update(members=len(ctx.members), points=[names(x) if arms else x for x in sorted({x for x, _ in points.values()})],
+                       rows=len(rows), significant=sum(t["significant"] for t in tests),
+                       verdicts=[(f"[{t['protocol']}] " if multiple else "") + verdict_line(t) for t in tests])
+    if protocols != [None]:
+        ctx.summary["protocols"] = protocols
 
 
 def _outcomes(ctx, member: str, perception: str, column: str) -> dict:
@@ -214,24 +216,24 @@ def _outcomes(ctx, member: str, perception: str, column: str) -> dict:
     return load_outcomes(path, perception, column)
 
 
-def _markdown(ctx, judged, points, x_key: str, perception: str, stratum_key: str = "seed") -> str:
+def _markdown(ctx, judged, points, x_key: str, perception: str, names: PointNames, stratum_key: str = "seed") -> str:
     xs = sorted({x for x, _ in points.values()})
-    kind = "Study of switches" if _ARM_NAMES else "Scale study"
-    what = f"{len(xs)} arms ({', '.join(_x_text(x) for x in xs)}; each tested against `{_x_text(xs[0])}`)" \
-        if _ARM_NAMES else f"{len(xs)} values of `{x_key}` ({', '.join(_x_text(x) for x in xs)})"
+    kind = "Study of switches" if names.arms else "Scale study"
+    what = f"{len(xs)} arms ({', '.join(names(x) for x in xs)}; each tested against `{names(xs[0])}`)" \
+        if names.arms else f"{len(xs)} values of `{x_key}` ({', '.join(names(x) for x in xs)})"
     lines = [f"# {kind} `{ctx.name}`", "", f"{len(ctx.members)} members at {what}; heatmaps: {perception}. Members:", ""]
     for m in ctx.members:
-        lines.append(f"- `{m}` ({x_key} = {_x_text(points[m][0])}, {stratum_key} {points[m][1]}): "
+        lines.append(f"- `{m}` ({x_key} = {names(points[m][0])}, {stratum_key} {points[m][1]}): "
                      f"`{' '.join(ctx.overrides[m])}`")
     for j in judged:
         if j["protocol"] is not None:
             lines += ["", f"## Judged under `{j['protocol']}`"]
         lines += _section(ctx, j["rows"], j["tests"], x_key, stratum_key, j["figure"],
-                          "###" if j["protocol"] is not None else "##")
+                          "###" if j["protocol"] is not None else "##", names)
     return "\n".join(lines)
 
 
-def _section(ctx, rows, tests, x_key: str, stratum_key: str, figure: str, level: str) -> list[str]:
+def _section(ctx, rows, tests, x_key: str, stratum_key: str, figure: str, level: str, names: PointNames) -> list[str]:
     lines = ["", f"{level} Success and collision at each point", "",
               "Pooled over the members at each point, with Wilson 95 % intervals; the mean over members has a bootstrap "
               "95 % interval that resamples flights within each member.", "",
@@ -240,7 +242,7 @@ def _section(ctx, rows, tests, x_key: str, stratum_key: str, figure: str, level:
               "|---|---|---|---|---|---|---|"]
     for r in rows:
         per = ", ".join(f"{stratum_key} {k}: {v[0]}/{v[1]}" for k, v in sorted(r["per_stratum"].items()))
-        lines.append(f"| {r['policy']} | {r['regime']} | {_x_text(r['x'])} | {per} | {_pct(r['success'])} "
+        lines.append(f"| {r['policy']} | {r['regime']} | {names(r['x'])} | {per} | {_pct(r['success'])} "
                      f"[{_pct(r['success_ci'][0])}, {_pct(r['success_ci'][1])}] | {_pct(r['mean'])} "
                      f"[{_pct(r['mean_ci'][0])}, {_pct(r['mean_ci'][1])}] | {_pct(r['collision'])} "
                      f"[{_pct(r['collision_ci'][0])}, {_pct(r['collision_ci'][1])}] |")
@@ -250,23 +252,23 @@ def _section(ctx, rows, tests, x_key: str, stratum_key: str, figure: str, level:
               "", f"| A | B | regime | {x_key} | pairs | A-only | B-only | paired difference (pts) | p | members ahead / behind |",
               "|---|---|---|---|---|---|---|---|---|---|"]
     for t in tests:
-        a = t["a"] if t["kind"] == "variants" else f"{t['a']} at {_x_text(t['x'])}"
-        b = t["b"] if t["kind"] == "variants" else f"{t['b']} at {_x_text(t['x_base'])}"
-        lines.append(f"| {a} | {b} | {t['regime']} | {_x_text(t['x'])} | {t['pairs']} | {t['a_only']} | {t['b_only']} | "
+        a = t["a"] if t["kind"] == "variants" else f"{t['a']} at {names(t['x'])}"
+        b = t["b"] if t["kind"] == "variants" else f"{t['b']} at {names(t['x_base'])}"
+        lines.append(f"| {a} | {b} | {t['regime']} | {names(t['x'])} | {t['pairs']} | {t['a_only']} | {t['b_only']} | "
                      f"{100 * t['difference']:+.1f} | {format_p(t['p_value'])} | "
                      f"{t['seeds_ahead']} / {t['seeds_behind']} of {t['seeds']} |")
     lines += ["", f"{level} What the tests allow us to say", ""]
     for a, b, regime in ctx.params.get("comparisons", []):
         first = smallest_significant(tests, a, b, regime)
-        where = (f"from {x_key} = {_x_text(first)} on (the smallest point where it is significant)" if first is not None
+        where = (f"from {x_key} = {names(first)} on (the smallest point where it is significant)" if first is not None
                  else "at none of the points measured")
         lines.append(f"- {a} beats {b} on {regime} {where}.")
-    lines += [f"- {x_key} = {_x_text(t['x'])}: {t['sentence']}" for t in tests]
+    lines += [f"- {x_key} = {names(t['x'])}: {t['sentence']}" for t in tests]
     lines += ["", f"![success and collision at each point]({figure})", ""]
     return lines
 
 
-def _figure(path, rows, x_label: str, regime: str, categorical: bool = False) -> None:
+def _figure(path, rows, x_label: str, regime: str, names: PointNames = PointNames()) -> None:
     import matplotlib
 
     matplotlib.use("Agg")
@@ -291,9 +293,9 @@ def _figure(path, rows, x_label: str, regime: str, categorical: bool = False) ->
                         if n:
                             ax.plot(r["x"], 100 * wins / n, ".", color=color, alpha=0.45, ms=5)
     for ax, what in zip(axes, ("success", "collision")):
-        if xs and min(xs) > 0 and not categorical:
+        if xs and min(xs) > 0 and not names.arms:
             ax.set_xscale("log")
-        ax.set_xticks(xs, [_x_text(x) for x in xs])
+        ax.set_xticks(xs, [names(x) for x in xs])
         ax.minorticks_off()
         ax.set_xlabel(x_label)
         ax.set_ylabel(f"{what} % ({regime})")
