@@ -349,10 +349,20 @@ def test_an_evaluation_stage_on_a_three_node_ray_cluster_flies_the_local_pools_e
     project, results = tiny_run
     local = {r["stage"]: r["key"] for r in results}["eval_bc@centroid"]
     record = json.loads((project / "artifacts" / "actions" / f"{local}.json").read_text())
+    from ray._common.utils import get_ray_address_file
+
     temp_dirs = [tempfile.mkdtemp(prefix=f"sgr-e2e{i}-", dir="/tmp") for i in range(3)]  # short: Ray's sockets
-    address_file = Path("/tmp/ray/ray_current_cluster")
+    # `Cluster` writes its address where `address=auto` looks for this machine's cluster: put
+    # back what was there at once, so no other Ray user here joins the test's cluster.
+    address_file = Path(get_ray_address_file(None))
     before = address_file.read_text() if address_file.is_file() else None
-    cluster = Cluster(initialize_head=True, head_node_args={"num_cpus": 1, "temp_dir": temp_dirs[0]})
+    try:
+        cluster = Cluster(initialize_head=True, head_node_args={"num_cpus": 1, "temp_dir": temp_dirs[0]})
+    finally:
+        if before is None:
+            address_file.unlink(missing_ok=True)
+        else:
+            address_file.write_text(before)
     try:
         for path in temp_dirs[1:]:
             cluster.add_node(num_cpus=1, temp_dir=path)
@@ -365,7 +375,5 @@ def test_an_evaluation_stage_on_a_three_node_ray_cluster_flies_the_local_pools_e
         assert rerun["outputs"]["episodes"]["hash"] == record["outputs"]["episodes"]["hash"]
     finally:
         cluster.shutdown()
-        if before is not None:
-            address_file.write_text(before)
         for path in temp_dirs:
             shutil.rmtree(path, ignore_errors=True)
