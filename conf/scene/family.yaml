@@ -12,4 +12,4 @@ family:
   size_m: [[6.5, 10.0], [5.0, 8.0], [2.7, 3.3]]
   obstacles: [1, 4]
   light: [0.75, 1.15]
-  max_draws: 20
+  max_draws: 50

@@ -28,7 +28,7 @@ SIZE_RANGE = ((6.5, 10.0), (5.0, 8.0), (2.7, 3.3))   # m: x, y, z of the room
 OBSTACLE_RANGE = (1, 4)                              # obstacles besides the table
 OBSTACLE_KINDS = ("ladder", "shelf", "pillar")
 LIGHT_RANGE = (0.75, 1.15)                           # a factor on every colour
-MAX_DRAWS = 20
+MAX_DRAWS = 50  # 27 % of draws passed (rooms 0-19 of families 0 and 1): 50 failing together is ~2e-7
 WALL_MARGIN = 0.3                                    # m, flyable volume inside the shell
 
 
