@@ -197,19 +197,19 @@ def _draw_layout(rng: np.random.Generator, params: FamilyParams) -> _Layout | No
         kind = OBSTACLE_KINDS[int(rng.integers(len(OBSTACLE_KINDS)))]
         if kind == "ladder":
             spot = place_obstacle(0.6, 1.0)
-            params_ = None if spot is None else {"cx": spot[0], "cy": spot[1]}
+            shape = None if spot is None else {"cx": spot[0], "cy": spot[1]}
         elif kind == "pillar":
             spot = place_obstacle(0.5, 0.5)
-            params_ = None if spot is None else {"cx": spot[0], "cy": spot[1], "radius": float(rng.uniform(0.18, 0.32))}
+            shape = None if spot is None else {"cx": spot[0], "cy": spot[1], "radius": float(rng.uniform(0.18, 0.32))}
         else:
             length = float(rng.uniform(1.0, 2.2))
             spot = place_obstacle(length, 0.4, near_wall=bool(rng.integers(2)))
-            params_ = None if spot is None else {"x0": spot[0] - length / 2, "x1": spot[0] + length / 2,
-                                                 "y_back": spot[1] - 0.2, "depth_dir": 1,
-                                                 "height": float(rng.uniform(1.4, 2.0))}
-        if params_ is None:
+            shape = None if spot is None else {"x0": spot[0] - length / 2, "x1": spot[0] + length / 2,
+                                               "y_back": spot[1] - 0.2, "depth_dir": 1,
+                                               "height": float(rng.uniform(1.4, 2.0))}
+        if shape is None:
             return None
-        obstacles.append((kind, params_))
+        obstacles.append((kind, shape))
     return _Layout(size, light, paints, tiles, seen, unseen, clock, red_clock, leafblower, boxes, cardboard, table,
                    obstacles)
 
