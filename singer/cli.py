@@ -325,6 +325,10 @@ def cmd_export_policy(args) -> int:
     from singer.policy.export import ExportError, export_pilot_files
 
     calibration = None
+    if args.calibration_frames is None:
+        from singer.policy.quantize import CALIBRATION_FRAMES
+
+        args.calibration_frames = CALIBRATION_FRAMES
     if args.int8:
         if args.calibration_frames < 1:
             raise PipelineError(f"--calibration-frames must be at least 1, got {args.calibration_frames}")
@@ -876,8 +880,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--int8", action="store_true",
                    help="quantize both graphs to int8 (onnxruntime static quantization; docs/deploy.md has its "
                         "measured latency, size and outcomes)")
-    p.add_argument("--calibration-frames", type=int, default=256, metavar="N",
-                   help="frames of the run's augment samples that calibrate the int8 ranges (default 256)")
+    p.add_argument("--calibration-frames", type=int, default=None, metavar="N",
+                   help="frames of the run's augment samples that calibrate the int8 ranges "
+                        "(default: singer.policy.quantize.CALIBRATION_FRAMES, 256)")
     _run_choice(p)
     p.set_defaults(func=cmd_export_policy)
 

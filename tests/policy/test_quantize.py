@@ -98,3 +98,14 @@ def test_bad_input_leaves_no_folder(fp32, tmp_path):
         quantize_pilot(fp32, tmp_path / "out", {**cal, "queries": cal["queries"][:3]})
     assert not (tmp_path / "out").exists()
     assert sorted(p.name for p in tmp_path.iterdir()) == ["full", "s.parquet"]
+
+
+def test_the_cli_default_calibration_count_is_the_quantizers():
+    from singer.cli import build_parser
+    from singer.policy.quantize import CALIBRATION_FRAMES
+
+    parser = build_parser()
+    sub = next(a for a in parser._actions if a.dest == "command" or getattr(a, "choices", None))
+    export = sub.choices["export-policy"]
+    option = next(a for a in export._actions if a.dest == "calibration_frames")
+    assert option.default is None and f"{CALIBRATION_FRAMES})" in option.help
